@@ -1,0 +1,1 @@
+"""Missions and what both processes share: bathymetry maps, geodesy, the vehicle I/O types."""

@@ -1,0 +1,150 @@
+"""A bathymetry grid in metres: depth lookup and the terrain-variation measure of the paper.
+
+Conventions (shared by the simulator, the autopilot and the loaders):
+- ``depth_m[row, col]``, positive down, NaN where there is no data or land;
+- row 0 is the southernmost row, column 0 the westernmost;
+- node (row, col) sits at ``east_m = east0_m + col * cell_m``, ``north_m = north0_m + row * cell_m``
+  in the map's local frame (see :class:`mission.geodesy.Georeference`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from mission.geodesy import Georeference
+
+
+class MapError(ValueError):
+    """A map could not be built or loaded; the message names the source and the problem."""
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class BathymetryMap:
+    depth_m: np.ndarray
+    cell_m: float
+    georef: Georeference
+    east0_m: float = 0.0
+    north0_m: float = 0.0
+    name: str = "map"
+    source: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        where = self.source or self.name
+        depth = np.asarray(self.depth_m)
+        if depth.ndim != 2:
+            raise MapError(f"{where}: depth grid must be 2-D, got shape {depth.shape}")
+        if depth.shape[0] < 2 or depth.shape[1] < 2:
+            raise MapError(f"{where}: depth grid must be at least 2x2, got {depth.shape}")
+        if not np.issubdtype(depth.dtype, np.floating):
+            try:
+                depth = depth.astype(np.float64)
+            except (TypeError, ValueError):
+                raise MapError(f"{where}: depth grid is not numeric (dtype {depth.dtype})") from None
+        if not np.isfinite(depth).any():
+            raise MapError(f"{where}: depth grid has no valid (finite) cell")
+        if not (np.isfinite(self.cell_m) and self.cell_m > 0):
+            raise MapError(f"{where}: cell_m must be a positive number, got {self.cell_m}")
+        if not (np.isfinite(self.east0_m) and np.isfinite(self.north0_m)):
+            raise MapError(f"{where}: east0_m/north0_m must be finite")
+        depth = np.where(np.isfinite(depth), depth, np.nan)
+        depth.setflags(write=False)
+        object.__setattr__(self, "depth_m", depth)
+
+    # --- geometry ---------------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.depth_m.shape
+
+    @property
+    def extent_m(self) -> tuple[float, float, float, float]:
+        """(east_min, east_max, north_min, north_max) of the node lattice."""
+        rows, cols = self.shape
+        return (
+            self.east0_m,
+            self.east0_m + (cols - 1) * self.cell_m,
+            self.north0_m,
+            self.north0_m + (rows - 1) * self.cell_m,
+        )
+
+    def cell_center(self, row, col):
+        """(east_m, north_m) of node (row, col); arrays broadcast."""
+        return (
+            self.east0_m + np.asarray(col) * self.cell_m,
+            self.north0_m + np.asarray(row) * self.cell_m,
+        )
+
+    def nearest_cell(self, east_m, north_m):
+        """(row, col) of the nearest node, as integer arrays (may lie outside the grid)."""
+        col = np.rint((np.asarray(east_m, float) - self.east0_m) / self.cell_m).astype(np.int64)
+        row = np.rint((np.asarray(north_m, float) - self.north0_m) / self.cell_m).astype(np.int64)
+        return row, col
+
+    def contains_cell(self, row, col) -> np.ndarray:
+        rows, cols = self.shape
+        row, col = np.asarray(row), np.asarray(col)
+        return (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+
+    # --- lookup -----------------------------------------------------------------------------
+    def depth_at(self, east_m, north_m) -> np.ndarray:
+        """Bilinear depth at N points; NaN outside the lattice or where a corner has no data.
+
+        Exact at nodes. Vectorised: one gather of four corners, no Python loop.
+        """
+        e = np.asarray(east_m, dtype=np.float64)
+        n = np.asarray(north_m, dtype=np.float64)
+        e, n = np.broadcast_arrays(e, n)
+        rows, cols = self.shape
+        fx = (e - self.east0_m) / self.cell_m
+        fy = (n - self.north0_m) / self.cell_m
+        inside = (fx >= 0) & (fx <= cols - 1) & (fy >= 0) & (fy <= rows - 1)
+        fx = np.where(inside, fx, 0.0)
+        fy = np.where(inside, fy, 0.0)
+        # The last node belongs to the cell on its left/below so that x = cols-1 stays in range.
+        ix = np.minimum(fx.astype(np.int64), cols - 2)
+        iy = np.minimum(fy.astype(np.int64), rows - 2)
+        tx = fx - ix
+        ty = fy - iy
+        flat = self._depth_flat
+        k = iy * cols + ix
+        d00 = flat[k]
+        d01 = flat[k + 1]
+        d10 = flat[k + cols]
+        d11 = flat[k + cols + 1]
+        out = (d00 * (1 - tx) + d01 * tx) * (1 - ty) + (d10 * (1 - tx) + d11 * tx) * ty
+        return np.where(inside, out, np.nan)
+
+    @cached_property
+    def _depth_flat(self) -> np.ndarray:
+        return np.ascontiguousarray(self.depth_m, dtype=np.float64).ravel()
+
+    # --- terrain measures -------------------------------------------------------------------
+    @cached_property
+    def terrain_variation(self) -> np.ndarray:
+        """M_I of the paper's eq. 4: max(|d depth/d east|, |d depth/d north|), scaled to [0, 1].
+
+        Gradients are central differences in metres per metre; cells whose gradient involves
+        missing data get 0 (no information there). A perfectly flat map gives all zeros.
+        """
+        d_north, d_east = np.gradient(self.depth_m, self.cell_m)
+        mi = np.fmax(np.abs(d_east), np.abs(d_north))
+        mi = np.where(np.isfinite(mi), mi, 0.0)
+        peak = mi.max()
+        if peak > 0:
+            mi = mi / peak
+        mi.setflags(write=False)
+        return mi
+
+    def traversable(self, min_depth_m: float) -> np.ndarray:
+        """Boolean grid: data present and seafloor at least ``min_depth_m`` deep."""
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(self.depth_m) & (self.depth_m >= min_depth_m)
+
+    # --- geodesy ----------------------------------------------------------------------------
+    def to_local(self, lat_deg, lon_deg):
+        return self.georef.to_local(lat_deg, lon_deg)
+
+    def to_geodetic(self, east_m, north_m):
+        return self.georef.to_geodetic(east_m, north_m)
