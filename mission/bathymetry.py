@@ -108,17 +108,32 @@ class BathymetryMap:
         tx = fx - ix
         ty = fy - iy
         flat = self._depth_flat
+        nan_flat = self._nan_flat
         k = iy * cols + ix
-        d00 = flat[k]
-        d01 = flat[k + 1]
-        d10 = flat[k + cols]
-        d11 = flat[k + cols + 1]
-        out = (d00 * (1 - tx) + d01 * tx) * (1 - ty) + (d10 * (1 - tx) + d11 * tx) * ty
+        w00 = (1 - tx) * (1 - ty)
+        w01 = tx * (1 - ty)
+        w10 = (1 - tx) * ty
+        w11 = tx * ty
+        out = w00 * flat[k] + w01 * flat[k + 1] + w10 * flat[k + cols] + w11 * flat[k + cols + 1]
+        # A corner without data poisons the value only if it carries weight, so a node next to a
+        # hole is still exact.
+        bad = (
+            (w00 > 0) & nan_flat[k]
+            | (w01 > 0) & nan_flat[k + 1]
+            | (w10 > 0) & nan_flat[k + cols]
+            | (w11 > 0) & nan_flat[k + cols + 1]
+        )
+        inside &= ~bad
         return np.where(inside, out, np.nan)
 
     @cached_property
     def _depth_flat(self) -> np.ndarray:
-        return np.ascontiguousarray(self.depth_m, dtype=np.float64).ravel()
+        # NaN stored as 0 so that zero-weight corners contribute nothing; see _nan_flat.
+        return np.nan_to_num(np.ascontiguousarray(self.depth_m, dtype=np.float64).ravel(), nan=0.0)
+
+    @cached_property
+    def _nan_flat(self) -> np.ndarray:
+        return ~np.isfinite(self.depth_m).ravel()
 
     # --- terrain measures -------------------------------------------------------------------
     @cached_property
@@ -129,7 +144,7 @@ class BathymetryMap:
         missing data get 0 (no information there). A perfectly flat map gives all zeros.
         """
         d_north, d_east = np.gradient(self.depth_m, self.cell_m)
-        mi = np.fmax(np.abs(d_east), np.abs(d_north))
+        mi = np.maximum(np.abs(d_east), np.abs(d_north))  # NaN if either gradient touches a hole
         mi = np.where(np.isfinite(mi), mi, 0.0)
         peak = mi.max()
         if peak > 0:

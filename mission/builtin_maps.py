@@ -1,0 +1,118 @@
+"""The built-in maps: the paper's toy seafloor and a real Salish Sea grid.
+
+``toy`` (França et al. 2015, Fig. 2): 81 x 46 nodes of 1 m (east 0..80 m, north 0..45 m; node
+(row=y, col=x) at east = x m, north = y m), a flat floor at 30 m with two Gaussian bumps
+``depth = 30 - 6 exp(-r^2 / (2 * 5^2))`` centred at (east, north) = (32, 38) m and (54, 5) m.
+The centres were chosen (by computing ``terrain_variation`` on the grid) so that:
+
+- the straight segment from start (15, 15) to goal (60, 25) crosses only cells with M_I < 0.016
+  (every corner node of every cell it touches; the bound asked for is 0.05);
+- one bump lies north and one south of that line, both in the middle half in east, and their
+  informative regions (M_I > 0.3) come within 7.6 m (north) and 7.1 m (south) of the segment:
+  a short detour the planner should find worth taking;
+- the shallowest point is 24 m deep: a vehicle at 20 m depth with 2 m clearance passes over.
+
+``salish-sea``: matplotlib's sample ``topobathy.npz`` (topography and bathymetry of the Salish
+Sea, 48.0..50.0 N, 126.0..122.0 W, 91 x 120 nodes, latitudes evenly spaced in Mercator
+so about 2.4 km north-south and 2.4 km east-west). Sea cells only (elevation < 0), regridded with
+:func:`mission.map_io.regrid_geographic` onto 2000 m cells (slightly finer than the source, so no
+sounding is averaged away) in a local tangent frame centred on the grid centre (49.0003 N,
+123.99995 W). The experiment route runs due east along the floor of the Strait of Juan de Fuca:
+start (-14000, -78000) m (48.2987 N, 124.1886 W), goal (18000, -78000) m (48.2986 N, 123.7574 W),
+32 km. Along it the depth stays between 176 and 206 m and M_I stays below 0.03; the basin flanks
+(M_I > 0.3) lie 2.8-6 km to either side and beyond both ends. (The Strait of Georgia was
+considered first, but at this resolution its floor is V-shaped: no 30 km straight route there
+is flat over more than 55 % of its length.)
+
+Maps are built once per process (``functools.lru_cache``) and are immutable, so every caller
+shares the same object.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import numpy as np
+
+from mission.bathymetry import BathymetryMap, MapError
+from mission.geodesy import Georeference
+from mission.map_io import regrid_geographic
+
+# --- toy ---------------------------------------------------------------------------------------
+TOY_ORIGIN_LAT_DEG = 41.15  # at sea off Leixões (Porto), the LAUV's home waters
+TOY_ORIGIN_LON_DEG = -8.75
+TOY_COLS = 81  # east 0..80 m
+TOY_ROWS = 46  # north 0..45 m
+TOY_CELL_M = 1.0
+TOY_FLOOR_DEPTH_M = 30.0
+TOY_BUMP_HEIGHT_M = 6.0
+TOY_BUMP_SIGMA_M = 5.0
+TOY_BUMP_CENTRES_EN_M: tuple[tuple[float, float], ...] = ((32.0, 38.0), (54.0, 5.0))
+TOY_START_EN_M = (15.0, 15.0)
+TOY_GOAL_EN_M = (60.0, 25.0)
+
+# --- salish-sea ---------------------------------------------------------------------------------
+SALISH_CELL_M = 2000.0
+SALISH_START_EN_M = (-14000.0, -78000.0)
+SALISH_GOAL_EN_M = (18000.0, -78000.0)
+SALISH_SAMPLE_DATA = "topobathy.npz"
+
+
+@functools.lru_cache(maxsize=None)
+def toy_map() -> BathymetryMap:
+    """The paper's Fig. 2 seafloor (see the module docstring for the exact design)."""
+    east_m, north_m = np.meshgrid(np.arange(TOY_COLS) * TOY_CELL_M, np.arange(TOY_ROWS) * TOY_CELL_M)
+    depth_m = np.full(east_m.shape, TOY_FLOOR_DEPTH_M)
+    for ce, cn in TOY_BUMP_CENTRES_EN_M:
+        r2 = (east_m - ce) ** 2 + (north_m - cn) ** 2
+        depth_m -= TOY_BUMP_HEIGHT_M * np.exp(-r2 / (2.0 * TOY_BUMP_SIGMA_M**2))
+    return BathymetryMap(
+        depth_m=depth_m,
+        cell_m=TOY_CELL_M,
+        georef=Georeference.local_tangent(TOY_ORIGIN_LAT_DEG, TOY_ORIGIN_LON_DEG),
+        east0_m=0.0,
+        north0_m=0.0,
+        name="toy",
+        source="built-in: França et al. 2015 Fig. 2 (flat floor, two Gaussian bumps)",
+    )
+
+
+@functools.lru_cache(maxsize=None)
+def salish_sea_map() -> BathymetryMap:
+    """Salish Sea bathymetry from matplotlib's sample data, on 2000 m metric cells."""
+    import matplotlib.cbook as cbook
+
+    try:
+        with cbook.get_sample_data(SALISH_SAMPLE_DATA) as dem:
+            elevation_m = np.asarray(dem["topo"], dtype=np.float64)
+            lon_deg = np.asarray(dem["longitude"], dtype=np.float64)
+            lat_deg = np.asarray(dem["latitude"], dtype=np.float64)
+    except (OSError, KeyError, ValueError) as exc:
+        raise MapError(f"salish-sea: matplotlib sample data {SALISH_SAMPLE_DATA} unavailable ({exc})") from None
+    with np.errstate(invalid="ignore"):
+        depth_m = np.where(elevation_m < 0, -elevation_m, np.nan)
+    return regrid_geographic(
+        lat_deg,
+        lon_deg,
+        depth_m,
+        cell_m=SALISH_CELL_M,
+        name="salish-sea",
+        source=f"built-in: matplotlib sample data {SALISH_SAMPLE_DATA} (Salish Sea), sea cells",
+        rectilinear=True,  # the sample's latitudes are evenly spaced in Mercator, not in degrees
+    )
+
+
+BUILDERS: dict[str, Callable[[], BathymetryMap]] = {
+    "toy": toy_map,
+    "salish-sea": salish_sea_map,
+}
+
+
+def builtin_map(name: str) -> BathymetryMap:
+    """The built-in map called ``name`` (one of ``BUILDERS``)."""
+    try:
+        builder = BUILDERS[name]
+    except KeyError:
+        raise MapError(f"{name}: not a built-in map (built-in maps: {', '.join(BUILDERS)})") from None
+    return builder()
