@@ -145,7 +145,8 @@ class BathymetryMap:
         """
         d_north, d_east = np.gradient(self.depth_m, self.cell_m)
         mi = np.maximum(np.abs(d_east), np.abs(d_north))  # NaN if either gradient touches a hole
-        mi = np.where(np.isfinite(mi), mi, 0.0)
+        # A hole's own central difference skips it, so mask the hole itself as well.
+        mi = np.where(np.isfinite(mi) & np.isfinite(self.depth_m), mi, 0.0)
         peak = mi.max()
         if peak > 0:
             mi = mi / peak
