@@ -1,0 +1,159 @@
+"""One closed loop in one process: simulator -> sensors -> localizer -> guidance -> control -> simulator.
+
+The loop exchanges only ``SensorSample`` and ``ActuatorCommand`` records between the simulated
+vehicle and the autopilot, the same records a MAVLink link carries in SITL. Ground truth is read
+from the simulator only to *record* the run for evaluation; the autopilot never receives it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from autopilot.core import AutopilotConfig, AutopilotCore
+from mission.bathymetry import BathymetryMap
+from sim_vehicle.dynamics import LauvParams, LauvState
+from sim_vehicle.sensors import ImuNoise, SonarParams
+from sim_vehicle.vehicle import SimulatedLauv
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoopSettings:
+    dt_s: float = 0.1
+    max_time_s: float = 600.0
+    snapshot_times_s: tuple[float, ...] = ()
+    record_every: int = 1  # keep every n-th sample of the trajectory (all metrics use every sample)
+    sonar: SonarParams = field(default_factory=SonarParams)
+    imu: ImuNoise = field(default_factory=ImuNoise)
+    vehicle: LauvParams = field(default_factory=LauvParams)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ValueError(f"dt_s must be positive, got {self.dt_s}")
+        if not (math.isfinite(self.max_time_s) and self.max_time_s > 0):
+            raise ValueError(f"max_time_s must be positive, got {self.max_time_s}")
+        if self.record_every < 1:
+            raise ValueError(f"record_every must be >= 1, got {self.record_every}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoopResult:
+    time_s: np.ndarray  # [K]
+    truth_en_m: np.ndarray  # [K, 2]
+    estimate_en_m: np.ndarray  # [K, 2]
+    spread_m: np.ndarray  # [K]
+    localised: np.ndarray  # [K] bool
+    snapshots: list[tuple[float, np.ndarray]]  # (time_s, particle east/north [M, 2])
+    rmse_m: float
+    final_error_m: float
+    max_error_m: float
+    path_length_m: float
+    route_finished: bool  # the autopilot believed it arrived
+    grounded: bool  # truth went over land / off the map / into the seafloor
+    duration_s: float
+    final_truth_en_m: tuple[float, float]
+
+
+def run_closed_loop(
+    bathymetry: BathymetryMap,
+    waypoints_en_m: np.ndarray,
+    *,
+    start_theta_rad: float,
+    config: AutopilotConfig,
+    settings: LoopSettings,
+    seed: int,
+) -> LoopResult:
+    """Fly ``waypoints_en_m`` from its first point; return the recorded run and its error metrics."""
+    sim_seq, ap_seq = np.random.SeedSequence(seed).spawn(2)
+    start = np.asarray(waypoints_en_m, float)[0]
+    initial = LauvState(
+        east_m=float(start[0]),
+        north_m=float(start[1]),
+        theta_rad=start_theta_rad,
+        u_m_s=0.0,
+        v_m_s=0.0,
+        r_rad_s=0.0,
+        depth_m=config.vehicle_depth_m,
+    )
+    sim = SimulatedLauv(
+        bathymetry,
+        initial_state=initial,
+        rng=np.random.default_rng(sim_seq),
+        params=settings.vehicle,
+        sonar=settings.sonar,
+        imu=settings.imu,
+    )
+    core = AutopilotCore(config, bathymetry, np.random.default_rng(ap_seq))
+    # The known initial pose of the paper (a GPS fix before the dive); not the running truth.
+    core.initialise(east_m=float(start[0]), north_m=float(start[1]), theta_rad=start_theta_rad)
+    core.set_route(waypoints_en_m)
+
+    dt = settings.dt_s
+    n_max = int(math.ceil(settings.max_time_s / dt))
+    min_floor_m = config.vehicle_depth_m  # truth below this seafloor depth = collision
+    snap_times = sorted(settings.snapshot_times_s)
+    snapshots: list[tuple[float, np.ndarray]] = []
+
+    times, truth, est_en, spread, loc = [], [], [], [], []
+    sq_err_sum = 0.0
+    max_err = 0.0
+    n_err = 0
+    path_len = 0.0
+    grounded = False
+    prev = (initial.east_m, initial.north_m)
+    err = 0.0
+
+    def record(t: float, st, est) -> None:
+        times.append(t)
+        truth.append((st.east_m, st.north_m))
+        est_en.append((est.east_m, est.north_m))
+        spread.append(est.spread_m)
+        loc.append(est.localised)
+
+    est = core.estimate()
+    record(0.0, sim.state, est)
+    cmd = core.command(0.0)
+    for k in range(1, n_max + 1):
+        sample = sim.step(cmd, dt)
+        cmd = core.step(sample, dt)
+        st = sim.state
+        est = core.estimate()
+        err = math.hypot(est.east_m - st.east_m, est.north_m - st.north_m)
+        sq_err_sum += err * err
+        n_err += 1
+        max_err = max(max_err, err)
+        path_len += math.hypot(st.east_m - prev[0], st.north_m - prev[1])
+        prev = (st.east_m, st.north_m)
+        t = sample.time_s
+        if k % settings.record_every == 0:
+            record(t, st, est)
+        while snap_times and t >= snap_times[0]:
+            snap_times.pop(0)
+            p = core.filter.particles
+            snapshots.append((t, p[:2].T.astype(np.float32)))
+        floor = float(bathymetry.depth_at(st.east_m, st.north_m))
+        if not math.isfinite(floor) or floor < min_floor_m:
+            grounded = True
+            break
+        if core.route_finished:
+            break
+    if times[-1] != t:
+        record(t, st, est)
+    return LoopResult(
+        time_s=np.asarray(times),
+        truth_en_m=np.asarray(truth),
+        estimate_en_m=np.asarray(est_en),
+        spread_m=np.asarray(spread),
+        localised=np.asarray(loc, bool),
+        snapshots=snapshots,
+        rmse_m=math.sqrt(sq_err_sum / max(n_err, 1)),
+        final_error_m=err,
+        max_error_m=max_err,
+        path_length_m=path_len,
+        route_finished=core.route_finished,
+        grounded=grounded,
+        duration_s=t,
+        final_truth_en_m=(st.east_m, st.north_m),
+    )

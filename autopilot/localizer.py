@@ -1,0 +1,512 @@
+"""Terrain-based localisation: the particle filter of Franca et al. (2015), section 3.
+
+Each particle is a full navigation state ``(east_m, north_m, theta_rad, u_m_s, v_m_s)``:
+position in the map's local frame, heading from east counter-clockwise (the paper's theta),
+and body surge/sway velocity. Velocity must be part of the state because the IMU gives only
+accelerations (paper eq. 12), so "prediction from the IMU measurements only" integrates each
+particle's own velocity.
+
+One step (:meth:`ParticleFilter.step`) is
+
+1. predict (paper step 2, eqs. 10 and 12): every particle integrates the measured accelerations
+   and yaw rate plus its own process noise, then moves with eq. 10;
+2. update (step 3, eqs. 3 and 13): log-weights += -(zbar_i - z)^2 / (2 sigma_w^2), where
+   zbar_i = m(x_i, y_i) - d is the sonar range the map predicts at the particle;
+3. resample (step 4) only every ``resample_period`` samples (the paper's Remark 1: 130 samples)
+   and/or when the effective sample size drops below a threshold.
+
+Weights are kept in the log domain and carried between resamplings (eq. 3 is recursive), so the
+estimate is the weighted mean; with uniform weights it is exactly eq. 2's 1/M mean.
+
+The filter never sees ground truth: its inputs are the IMU, the sonar, the pressure depth, the
+map and the initial fix. Everything is vectorised over particles (no per-particle Python loop);
+the cost of a step is linear in the number of particles (plus O(M log M) only for the stratified
+and multinomial schemes at a resampling).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+from dataclasses import dataclass
+
+import numpy as np
+
+from autopilot.resampling import RESAMPLING_SCHEMES, effective_sample_size, get_scheme
+from mission.bathymetry import BathymetryMap
+from mission.vehicle_interface import SensorSample
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "EAST",
+    "NORTH",
+    "THETA",
+    "U",
+    "V",
+    "STATE_NAMES",
+    "NavEstimate",
+    "ParticleFilter",
+    "ParticleFilterParams",
+]
+
+# Rows of the [5, M] structure-of-arrays particle block.
+EAST, NORTH, THETA, U, V = range(5)
+STATE_NAMES: tuple[str, ...] = ("east_m", "north_m", "theta_rad", "u_m_s", "v_m_s")
+_STATE_DIM = len(STATE_NAMES)
+_DTYPES = {"float64": np.float64, "float32": np.float32}
+
+
+def _wrap_angle(angle_rad):
+    """Wrap to [-pi, pi)."""
+    return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParticleFilterParams:
+    """Particle-filter settings; defaults are the paper's where it gives one (M = 200, 130).
+
+    Noise figures are standard deviations. Process noise is applied once per sample (per call
+    of :meth:`ParticleFilter.predict`), whatever ``dt_s``.
+    """
+
+    n_particles: int = 200  # paper, section 5.2
+    # Initial spread around the fix (paper step 1: "random deviations from a known initial pose").
+    init_sigma_east_m: float = 1.0
+    init_sigma_north_m: float = 1.0
+    init_sigma_theta_rad: float = 0.02
+    init_sigma_u_m_s: float = 0.05
+    init_sigma_v_m_s: float = 0.02
+    # Process noise (paper step 2: predictions "perturbed by random variables").
+    # Added to each particle's copy of the measured acceleration. The accelerometer of Table 1
+    # is N(0.01, 0.001): its 0.01 m/s^2 bias, not its 0.001 noise, dominates (0.6 m/s and 18 m
+    # of dead-reckoning error after 60 s), and the bias is not estimated, so the particles'
+    # velocities must diffuse fast enough for the sonar to select those that absorb it. With
+    # 0.02 the cloud drifted with the bias and the filter diverged in every one of 24 trials
+    # (4 rugged maps x 6 seeds, 60 s, Table 1 IMU); with 0.1 it tracked.
+    accel_noise_m_s2: float = 0.1
+    # Twice the gyroscope's sigma of Table 1 (0.1 rad/s): the heading must also absorb the
+    # unmodelled gyro bias (0.01 rad/s) and the heading/sway ambiguity, and 200 particles
+    # re-diversify too slowly after a resampling with 0.1 (larger errors in trials).
+    gyro_noise_rad_s: float = 0.2
+    position_noise_m: float = 0.02  # random walk per sample: unmodelled motion (currents, slip)
+    # Measurement: sigma_w of eq. 3. Larger than the sonar's 0.2 m (Table 1) because the
+    # likelihood must also absorb the bilinear-interpolation error of the map, the map's own
+    # error and the sonar's footprint on a slope; MBARI TRN adds 1 m^2 of map variance for the
+    # same reason. Too small a sigma_w makes the weights collapse onto a single particle.
+    sonar_sigma_m: float = 0.5
+    # Per-ping log-likelihood floor: a particle off the map or over a no-data cell (NaN lookup)
+    # gets this, as does any particle whose innovation is worse than sqrt(-2 floor) sigma_w
+    # (10 sigma_w for -50). Finite, so such particles die at the next resampling instead of
+    # poisoning the weights with NaN, and one outlier ping cannot wipe out every particle.
+    log_likelihood_floor: float = -50.0
+    # Resampling (paper step 4, Remark 1: "importance resampling every 130 samples").
+    # With the Table 1 IMU and 200 particles the fixed period alone lets the weights collapse
+    # onto one particle long before the 130th sample, and the filter lost track in most trials
+    # (>80 % of them ended more than 2 m off); ess_threshold_fraction=0.5 fixed that. The
+    # defaults stay the paper's so that the reproduction runs what the paper describes.
+    resample_period: int | None = 130  # samples since the last resampling; None: no fixed period
+    ess_threshold_fraction: float | None = None  # also resample when ESS < this * M
+    scheme: str = "systematic"
+    # Roughening after resampling (Gordon et al. 1993): jitter each state with
+    # sigma = K * E * M^(-1/d), E its max-min range over the particles, d = 5. 0 disables.
+    # Meant for infrequent resampling: with ESS-triggered resampling (every few samples on
+    # rugged terrain) K = 0.2 inflated the cloud until the filter diverged in trials.
+    roughening_k: float = 0.0
+    # Health: "not localised" when the 2-sigma horizontal spread exceeds this, or when the ESS
+    # fraction found at a resampling was below min_ess_fraction (the cloud had collapsed).
+    not_localised_spread_m: float = 5.0
+    min_ess_fraction: float = 0.01
+    # Order of the Euler step. False: eq. 10 with the velocity and heading at the start of the
+    # sample, then the velocities (eq. 11 order, explicit Euler: a sample's IMU reading is the
+    # acceleration over the interval that ends at it). True: velocities first (semi-implicit).
+    use_updated_velocity: bool = False
+    dtype: str = "float64"  # or "float32" (halves memory; the random stream is the same)
+
+    def __post_init__(self) -> None:
+        n = self.n_particles
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+            raise ValueError(f"n_particles must be an integer, got {self.n_particles!r}")
+        if self.n_particles < 1:
+            raise ValueError(f"n_particles must be >= 1, got {self.n_particles}")
+        for name in (
+            "init_sigma_east_m",
+            "init_sigma_north_m",
+            "init_sigma_theta_rad",
+            "init_sigma_u_m_s",
+            "init_sigma_v_m_s",
+            "accel_noise_m_s2",
+            "gyro_noise_rad_s",
+            "position_noise_m",
+            "roughening_k",
+            "min_ess_fraction",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+        for name in ("sonar_sigma_m", "not_localised_spread_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+        floor = self.log_likelihood_floor
+        if not (isinstance(floor, numbers.Real) and math.isfinite(floor) and floor < 0):
+            raise ValueError(f"log_likelihood_floor must be finite and < 0, got {floor!r}")
+        period = self.resample_period
+        if period is not None:
+            if isinstance(period, bool) or not isinstance(period, (int, np.integer)) or period < 1:
+                raise ValueError(f"resample_period must be an integer >= 1 or None, got {period!r}")
+        frac = self.ess_threshold_fraction
+        if frac is not None and not (isinstance(frac, numbers.Real) and 0 < frac <= 1):
+            raise ValueError(f"ess_threshold_fraction must be in (0, 1] or None, got {frac!r}")
+        if self.min_ess_fraction > 1:
+            raise ValueError(f"min_ess_fraction must be in [0, 1], got {self.min_ess_fraction!r}")
+        if self.scheme not in RESAMPLING_SCHEMES:
+            known = ", ".join(sorted(RESAMPLING_SCHEMES))
+            raise ValueError(f"scheme: unknown resampling scheme {self.scheme!r} (known: {known})")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        if not isinstance(self.use_updated_velocity, bool):
+            raise ValueError(
+                f"use_updated_velocity must be a bool, got {self.use_updated_velocity!r}"
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
+class NavEstimate:
+    """The filter's belief summarised (paper eq. 2, weighted); carries no time of its own."""
+
+    east_m: float
+    north_m: float
+    theta_rad: float  # circular weighted mean, in [-pi, pi)
+    u_m_s: float
+    v_m_s: float
+    covariance_en_m2: np.ndarray  # 2x2 weighted covariance of (east, north), read-only
+    theta_sigma_rad: float  # weighted RMS of the wrapped heading deviations
+    ess: float  # effective sample size of the current weights, in [1, M]
+    ess_fraction: float  # ess / M
+    spread_m: float  # 2 * sqrt(largest eigenvalue of covariance_en_m2)
+    localised: bool
+    samples_since_resample: int
+
+
+class ParticleFilter:
+    """Bootstrap particle filter fusing IMU, a single down-looking sonar and a bathymetry map.
+
+    Particles are a [5, M] structure-of-arrays (rows EAST, NORTH, THETA, U, V); heading is
+    kept unwrapped between resamplings so that spreads and roughening never see a 2 pi jump.
+    """
+
+    def __init__(
+        self,
+        params: ParticleFilterParams,
+        bathymetry: BathymetryMap,
+        *,
+        initial_east_m: float,
+        initial_north_m: float,
+        initial_theta_rad: float,
+        initial_u_m_s: float = 0.0,
+        initial_v_m_s: float = 0.0,
+        rng: np.random.Generator,
+    ) -> None:
+        if not isinstance(params, ParticleFilterParams):
+            raise TypeError(f"params must be ParticleFilterParams, got {type(params).__name__}")
+        if not isinstance(bathymetry, BathymetryMap):
+            raise TypeError(f"bathymetry must be a BathymetryMap, got {type(bathymetry).__name__}")
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        self._params = params
+        self._map = bathymetry
+        self._rng = rng
+        self._dtype = np.dtype(_DTYPES[params.dtype])
+        self._resample = get_scheme(params.scheme)
+        m = params.n_particles
+        self._x = np.empty((_STATE_DIM, m), dtype=self._dtype)
+        self._log_w = np.zeros(m, dtype=np.float64)
+        self._samples_since_resample = 0
+        self._ess_collapsed = False
+        self._n_resamples = 0
+        self._was_localised = True
+        self.reset(
+            initial_east_m,
+            initial_north_m,
+            initial_theta_rad,
+            u_m_s=initial_u_m_s,
+            v_m_s=initial_v_m_s,
+        )
+
+    # --- accessors --------------------------------------------------------------------------
+    @property
+    def params(self) -> ParticleFilterParams:
+        return self._params
+
+    @property
+    def n_particles(self) -> int:
+        return self._params.n_particles
+
+    @property
+    def particles(self) -> np.ndarray:
+        """Read-only live [5, M] view of the particle states (rows EAST, NORTH, THETA, U, V).
+
+        It follows the filter (copy it to keep a snapshot); heading is unwrapped.
+        """
+        view = self._x.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def log_weights(self) -> np.ndarray:
+        """Read-only view of the log-weights, normalised so that their maximum is 0."""
+        view = self._log_w.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def samples_since_resample(self) -> int:
+        return self._samples_since_resample
+
+    @property
+    def n_resamples(self) -> int:
+        """How many resamplings have happened since construction or the last reset."""
+        return self._n_resamples
+
+    # --- initialisation ---------------------------------------------------------------------
+    def reset(
+        self,
+        east_m: float,
+        north_m: float,
+        theta_rad: float,
+        *,
+        u_m_s: float = 0.0,
+        v_m_s: float = 0.0,
+        sigma_east_m: float | None = None,
+        sigma_north_m: float | None = None,
+    ) -> None:
+        """Re-draw every particle around a fix (paper step 1) and make the weights uniform.
+
+        ``sigma_east_m``/``sigma_north_m`` override the parameters' initial spread, e.g. with a
+        GPS fix's horizontal accuracy; the other spreads come from the parameters.
+        """
+        values = {
+            "east_m": east_m,
+            "north_m": north_m,
+            "theta_rad": theta_rad,
+            "u_m_s": u_m_s,
+            "v_m_s": v_m_s,
+        }
+        for name, value in values.items():
+            if not math.isfinite(value):
+                raise ValueError(f"reset: {name} must be finite, got {value!r}")
+        p = self._params
+        sigmas = [
+            p.init_sigma_east_m if sigma_east_m is None else sigma_east_m,
+            p.init_sigma_north_m if sigma_north_m is None else sigma_north_m,
+            p.init_sigma_theta_rad,
+            p.init_sigma_u_m_s,
+            p.init_sigma_v_m_s,
+        ]
+        for name, sigma in (("sigma_east_m", sigmas[EAST]), ("sigma_north_m", sigmas[NORTH])):
+            if not (math.isfinite(sigma) and sigma >= 0):
+                raise ValueError(f"reset: {name} must be finite and >= 0, got {sigma!r}")
+        mean = np.array([east_m, north_m, float(_wrap_angle(theta_rad)), u_m_s, v_m_s])
+        # Drawn in float64 whatever the storage dtype, so float32 and float64 filters given the
+        # same seed consume the same random numbers.
+        draws = self._rng.standard_normal((_STATE_DIM, self.n_particles))
+        self._x[...] = mean[:, None] + np.asarray(sigmas)[:, None] * draws
+        self._log_w.fill(0.0)
+        self._samples_since_resample = 0
+        self._ess_collapsed = False
+        self._n_resamples = 0
+        self._was_localised = True
+        logger.debug(
+            "particle filter reset at east=%.2f north=%.2f theta=%.3f (M=%d)",
+            east_m,
+            north_m,
+            theta_rad,
+            self.n_particles,
+        )
+
+    # --- the three steps --------------------------------------------------------------------
+    def predict(
+        self, accel_u_m_s2: float, accel_v_m_s2: float, gyro_r_rad_s: float, dt_s: float
+    ) -> None:
+        """Propagate every particle by one sample with the IMU readings (eqs. 10, 12).
+
+        u += dt (a_u + n_a), v += dt (a_v + n_a), theta += dt (g + n_g),
+        east += dt (u cos theta - v sin theta) + n_p, north += dt (u sin theta + v cos theta) + n_p,
+        with the velocity and heading from before this sample's increment (explicit Euler, the
+        order of eqs. 10-11) unless ``use_updated_velocity``.
+        """
+        for name, value in (
+            ("accel_u_m_s2", accel_u_m_s2),
+            ("accel_v_m_s2", accel_v_m_s2),
+            ("gyro_r_rad_s", gyro_r_rad_s),
+        ):
+            if not math.isfinite(value):
+                raise ValueError(f"predict: {name} must be finite, got {value!r}")
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"predict: dt_s must be finite and > 0, got {dt_s!r}")
+        p = self._params
+        x = self._x
+        if p.use_updated_velocity:
+            self._integrate_velocity(accel_u_m_s2, accel_v_m_s2, gyro_r_rad_s, dt_s)
+        cos_t = np.cos(x[THETA])
+        sin_t = np.sin(x[THETA])
+        u, v = x[U], x[V]
+        x[EAST] += dt_s * (u * cos_t - v * sin_t)
+        x[NORTH] += dt_s * (u * sin_t + v * cos_t)
+        if not p.use_updated_velocity:
+            self._integrate_velocity(accel_u_m_s2, accel_v_m_s2, gyro_r_rad_s, dt_s)
+        if p.position_noise_m > 0:
+            noise = self._rng.standard_normal((2, self.n_particles))
+            noise *= p.position_noise_m
+            x[EAST:NORTH + 1] += noise
+
+    def _integrate_velocity(
+        self, accel_u_m_s2: float, accel_v_m_s2: float, gyro_r_rad_s: float, dt_s: float
+    ) -> None:
+        """Velocities and heading: measured rate plus each particle's own noise, times dt."""
+        p = self._params
+        x = self._x
+        x[U] += dt_s * accel_u_m_s2
+        x[V] += dt_s * accel_v_m_s2
+        x[THETA] += dt_s * gyro_r_rad_s
+        # Noise rows are drawn only for non-zero sigmas (a zero sigma is an exact model), and
+        # always in float64 so that the stream does not depend on the storage dtype.
+        if p.accel_noise_m_s2 > 0:
+            noise = self._rng.standard_normal((2, self.n_particles))
+            noise *= dt_s * p.accel_noise_m_s2
+            x[U:V + 1] += noise
+        if p.gyro_noise_rad_s > 0:
+            x[THETA] += (dt_s * p.gyro_noise_rad_s) * self._rng.standard_normal(self.n_particles)
+
+    def update(self, sonar_range_m: float, vehicle_depth_m: float) -> bool:
+        """Weight the particles by one sonar range (eqs. 3 and 13, in the log domain).
+
+        Returns False (and changes nothing) when there is no return (NaN range) or no depth.
+        """
+        if not (math.isfinite(sonar_range_m) and math.isfinite(vehicle_depth_m)):
+            return False
+        p = self._params
+        expected_range_m = self._map.depth_at(self._x[EAST], self._x[NORTH])
+        expected_range_m -= vehicle_depth_m
+        innovation = expected_range_m - sonar_range_m
+        log_lik = innovation * innovation
+        log_lik *= -0.5 / (p.sonar_sigma_m * p.sonar_sigma_m)
+        # fmax maps NaN (off the map / no data) to the floor as well as capping outliers.
+        np.fmax(log_lik, p.log_likelihood_floor, out=log_lik)
+        self._log_w += log_lik
+        # Subtracting the maximum keeps the best particle at 0: no drift towards -inf, and the
+        # normalisation constant of eq. 3 is irrelevant anyway.
+        self._log_w -= self._log_w.max()
+        return True
+
+    def effective_sample_size(self) -> float:
+        return effective_sample_size(self._log_w)
+
+    def maybe_resample(self) -> bool:
+        """Resample if the period has elapsed or the ESS is below the threshold; True if done."""
+        p = self._params
+        due = p.resample_period is not None and self._samples_since_resample >= p.resample_period
+        if not due and p.ess_threshold_fraction is not None:
+            due = self.effective_sample_size() < p.ess_threshold_fraction * self.n_particles
+        if due:
+            self.resample()
+        return due
+
+    def resample(self) -> None:
+        """Importance resampling (paper step 4), then uniform weights and optional roughening."""
+        p = self._params
+        m = self.n_particles
+        ess = self.effective_sample_size()
+        self._ess_collapsed = ess < p.min_ess_fraction * m
+        if self._ess_collapsed:
+            logger.info("ESS collapsed to %.1f of %d particles at resampling", ess, m)
+        weights = np.exp(self._log_w - self._log_w.max())
+        weights /= weights.sum()
+        indices = self._resample(weights, self._rng, m)
+        self._x[...] = self._x[:, indices]
+        self._log_w.fill(0.0)
+        # Re-centre headings on their circular mean: bounded magnitudes (float32 precision) and
+        # one branch of the angle for every particle.
+        theta = self._x[THETA]
+        mean_theta = math.atan2(float(np.sin(theta).mean()), float(np.cos(theta).mean()))
+        theta[...] = mean_theta + _wrap_angle(theta - mean_theta)
+        if p.roughening_k > 0:
+            self._roughen()
+        self._samples_since_resample = 0
+        self._n_resamples += 1
+
+    def _roughen(self) -> None:
+        """Gordon et al. (1993) roughening: sigma_j = K * E_j * M^(-1/d) for each state j."""
+        m = self.n_particles
+        spread = self._x.max(axis=1).astype(np.float64) - self._x.min(axis=1)
+        sigma = self._params.roughening_k * spread * m ** (-1.0 / _STATE_DIM)
+        self._x += sigma[:, None] * self._rng.standard_normal((_STATE_DIM, m))
+
+    def step(self, sample: SensorSample, dt_s: float) -> bool:
+        """predict + update + maybe_resample for one sensor sample; True if it resampled.
+
+        Every sample counts towards ``resample_period``, with or without a sonar return.
+
+        ``sample`` carries the IMU readings over the ``dt_s`` that ends at ``sample.time_s`` and
+        the sonar range taken there. A GPS fix in the sample is not used here: the caller
+        re-initialises with :meth:`reset` (it owns the map's georeference and the policy).
+        """
+        self.predict(sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s, dt_s)
+        self.update(sample.sonar_range_m, sample.depth_m)
+        self._samples_since_resample += 1
+        return self.maybe_resample()
+
+    # --- belief -----------------------------------------------------------------------------
+    def estimate(self) -> NavEstimate:
+        """Weighted mean and spread of the particles (eq. 2 with the current weights)."""
+        p = self._params
+        m = self.n_particles
+        w = np.exp(self._log_w - self._log_w.max())
+        w /= w.sum()
+        x = self._x.astype(np.float64, copy=False)
+        east = float(w @ x[EAST])
+        north = float(w @ x[NORTH])
+        u = float(w @ x[U])
+        v = float(w @ x[V])
+        sin_t = np.sin(x[THETA])
+        cos_t = np.cos(x[THETA])
+        theta = math.atan2(float(w @ sin_t), float(w @ cos_t))
+        dtheta = _wrap_angle(x[THETA] - theta)
+        theta_sigma = math.sqrt(float(w @ (dtheta * dtheta)))
+        de = x[EAST] - east
+        dn = x[NORTH] - north
+        wde = w * de
+        var_e = float(wde @ de)
+        cov_en = float(wde @ dn)
+        var_n = float((w * dn) @ dn)
+        cov = np.array([[var_e, cov_en], [cov_en, var_n]])
+        cov.setflags(write=False)
+        half_trace = 0.5 * (var_e + var_n)
+        lam_max = half_trace + math.hypot(0.5 * (var_e - var_n), cov_en)
+        spread = 2.0 * math.sqrt(max(lam_max, 0.0))
+        ess = float(1.0 / (w @ w))
+        localised = spread <= p.not_localised_spread_m and not self._ess_collapsed
+        if localised != self._was_localised:
+            logger.info(
+                "particle filter %s (spread %.2f m, ESS %.1f)",
+                "localised" if localised else "NOT localised",
+                spread,
+                ess,
+            )
+            self._was_localised = localised
+        return NavEstimate(
+            east_m=east,
+            north_m=north,
+            theta_rad=float(_wrap_angle(theta)),
+            u_m_s=u,
+            v_m_s=v,
+            covariance_en_m2=cov,
+            theta_sigma_rad=theta_sigma,
+            ess=ess,
+            ess_fraction=ess / m,
+            spread_m=spread,
+            localised=localised,
+            samples_since_resample=self._samples_since_resample,
+        )
