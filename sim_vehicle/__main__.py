@@ -1,0 +1,324 @@
+"""``lauv-sim``: the simulated LAUV as a process serving MAVLink 2 HIL over UDP (lockstep SITL).
+
+Arguments are parsed here, at the edge, into frozen config dataclasses
+(:class:`~sim_vehicle.lockstep.SimConfig`, :class:`~sim_vehicle.server.ServerConfig`); an invalid
+value is an argparse error naming the option (exit status 2). :func:`main` takes the configs.
+Once the socket is bound, exactly one line goes to stdout:
+
+    LAUV-SIM READY udp://127.0.0.1:<port> sysid=<n> map=<name>
+
+Logs go to stderr. SIGINT / SIGTERM stop the server cleanly (exit status 0).
+The wire protocol is ``docs/sitl-protocol.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+import re
+import signal
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from mission.bathymetry import BathymetryMap, MapError
+from mission.builtin_maps import SALISH_START_EN_M, TOY_START_EN_M
+from mission.maps import BUILTIN_MAPS, load_map
+from sim_vehicle.dynamics import LauvParams, LauvState
+from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig
+from sim_vehicle.sensors import ImuNoise, SonarParams
+from sim_vehicle.server import BoundServer, Mode, ServerConfig, is_loopback_host, serve
+
+log = logging.getLogger("sim_vehicle")
+
+DEFAULT_START_EN_M: dict[str, tuple[float, float]] = {"toy": TOY_START_EN_M, "salish-sea": SALISH_START_EN_M}
+DEFAULT_HEADING_DEG = 90.0  # east = the paper's theta = 0
+MAX_DT_S = 60.0
+_LISTEN_RE = re.compile(r"^udp://(?:\[(?P<v6>[^\]]+)\]|(?P<host>[^:/\[\]]+)):(?P<port>\d{1,5})$")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Listen:
+    host: str
+    port: int
+
+
+@dataclass(frozen=True, kw_only=True)
+class CliConfig:
+    """Everything ``lauv-sim`` was asked to do, before the map is loaded."""
+
+    map_spec: str
+    start_east_m: float | None  # None = the map's default start
+    start_north_m: float | None
+    start_heading_deg: float  # from north, clockwise
+    start_depth_m: float
+    dt_usec: int
+    seed: int
+    sysid: int
+    include_truth: bool
+    sonar: SonarParams
+    imu: ImuNoise
+    current_east_m_s: float
+    current_north_m_s: float
+    server: ServerConfig
+    log_level: str
+
+
+# --- argparse value types (their messages name the option through argparse) ---------------------
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def _probability(text: str) -> float:
+    value = _finite(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    return value
+
+
+def _dt_usec(text: str) -> int:
+    value = _finite(text)
+    if not 0 < value <= MAX_DT_S:
+        raise argparse.ArgumentTypeError(f"must be in (0, {MAX_DT_S:g}] seconds, got {text!r}")
+    usec = round(value * 1e6)
+    # Simulation time is kept in integer microseconds, so dt must be a whole number of them.
+    if usec < 1 or abs(value * 1e6 - usec) > 1e-3:
+        raise argparse.ArgumentTypeError(f"must be a whole number of microseconds, got {text!r}")
+    return usec
+
+
+def _int_in(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {text!r}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _listen(text: str) -> Listen:
+    m = _LISTEN_RE.match(text.strip())
+    if m is None:
+        raise argparse.ArgumentTypeError(f"expected udp://HOST:PORT (e.g. udp://127.0.0.1:0), got {text!r}")
+    port = int(m["port"])
+    if port > 65535:
+        raise argparse.ArgumentTypeError(f"port must be in 0..65535, got {port}")
+    return Listen(host=m["v6"] or m["host"], port=port)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lauv-sim",
+        description=(
+            "The simulated LAUV as a MAVLink 2 HIL simulator over UDP (lockstep SITL). Answers each "
+            "HIL_ACTUATOR_CONTROLS with one datagram [HIL_STATE_QUATERNION] DISTANCE_SENSOR [HIL_GPS] "
+            "HIL_SENSOR. Prints 'LAUV-SIM READY udp://HOST:PORT sysid=N map=NAME' once bound. "
+            "Protocol: docs/sitl-protocol.md."
+        ),
+    )
+    p.add_argument("--map", default="toy", metavar="NAME|FILE",
+                   help=f"bathymetry: a built-in map ({', '.join(BUILTIN_MAPS)}) or a map file (default: toy)")
+    p.add_argument("--listen", type=_listen, default=Listen(host="127.0.0.1", port=0), metavar="udp://HOST:PORT",
+                   help="address to bind (default udp://127.0.0.1:0, port 0 = chosen by the OS); "
+                        "non-loopback hosts are refused unless --allow-remote")
+    p.add_argument("--allow-remote", action="store_true", help="allow --listen on a non-loopback address")
+    p.add_argument("--sysid", type=_int_in(1, 255), default=1, metavar="N",
+                   help="MAVLink system id the simulator sends with (component 200, IMU) (default 1)")
+    p.add_argument("--seed", type=_int_in(0, 2**63 - 1), default=0, metavar="N",
+                   help="random seed of every sensor noise stream (default 0)")
+    p.add_argument("--dt", type=_dt_usec, default=100_000, metavar="SECONDS",
+                   help="physics step / sample time, a whole number of microseconds (default 0.1)")
+    g = p.add_argument_group("start pose")
+    g.add_argument("--start-east", type=_finite, metavar="M",
+                   help="start east in the map frame (default: the map's start, toy 15; a file map's centre)")
+    g.add_argument("--start-north", type=_finite, metavar="M", help="start north (default: toy 15)")
+    g.add_argument("--start-heading-deg", type=_finite, default=DEFAULT_HEADING_DEG, metavar="DEG",
+                   help="start heading from NORTH, clockwise, as a ground station shows it (default 90 = east)")
+    g.add_argument("--start-depth", type=_non_negative, default=0.0, metavar="M",
+                   help="start depth, positive down (default 0: at the surface, with GPS)")
+    g = p.add_argument_group("timing")
+    mode = g.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="mode", action="store_const", const=Mode.LOCKSTEP,
+                      help="step the physics once per new actuator frame counter (default)")
+    mode.add_argument("--realtime", dest="mode", action="store_const", const=Mode.REALTIME,
+                      help="free-running: step on a timer at --speedup x real time and send each frame "
+                           "to the latest autopilot address")
+    g.add_argument("--speedup", type=_non_negative, default=None, metavar="X",
+                   help="lockstep: at most X times real time, 0 = as fast as possible (default 0); "
+                        "realtime: X times real time (default 1)")
+    g = p.add_argument_group("faults and environment")
+    g.add_argument("--sonar-dropout", type=_probability, default=0.0, metavar="P",
+                   help="probability that a sonar ping gives no return (default 0)")
+    g.add_argument("--sonar-max-range", type=_finite, default=SonarParams().max_range_m, metavar="M",
+                   help=f"sonar maximum range (default {SonarParams().max_range_m:g})")
+    g.add_argument("--imu-accel-bias", type=_finite, default=0.0, metavar="M_S2",
+                   help="extra accelerometer bias on both axes, on top of Table 1 (default 0)")
+    g.add_argument("--imu-gyro-bias", type=_finite, default=0.0, metavar="RAD_S",
+                   help="extra gyro bias, on top of Table 1 (default 0)")
+    g.add_argument("--current-east", type=_finite, default=0.0, metavar="M_S", help="water current east (default 0)")
+    g.add_argument("--current-north", type=_finite, default=0.0, metavar="M_S", help="water current north (default 0)")
+    p.add_argument("--no-truth", dest="truth", action="store_false",
+                   help="do not send HIL_STATE_QUATERNION (ground truth)")
+    p.add_argument("--log-level", default="INFO", type=str.upper,
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"], help="stderr log level (default INFO)")
+    return p
+
+
+def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | None = None) -> CliConfig:
+    """Arguments -> :class:`CliConfig`; invalid values exit 2 through ``parser.error``."""
+    parser = parser or build_parser()
+    a = parser.parse_args(argv)
+    mode = a.mode or Mode.LOCKSTEP
+    speedup = a.speedup if a.speedup is not None else (1.0 if mode is Mode.REALTIME else 0.0)
+    if mode is Mode.REALTIME and speedup <= 0:
+        parser.error("argument --speedup: must be > 0 with --realtime")
+    # Refused here, before anything is bound or sent.
+    if not a.allow_remote and not is_loopback_host(a.listen.host):
+        parser.error(
+            f"argument --listen: {a.listen.host} is not a loopback address; "
+            "the simulator only listens on loopback unless --allow-remote is given"
+        )
+    if (a.start_east is None) != (a.start_north is None):
+        parser.error("argument --start-east/--start-north: give both or neither")
+    try:
+        sonar = SonarParams(dropout_probability=a.sonar_dropout, max_range_m=a.sonar_max_range)
+    except ValueError as exc:
+        parser.error(f"argument --sonar-max-range: {exc}")
+    imu = ImuNoise(extra_accel_bias_m_s2=a.imu_accel_bias, extra_gyro_bias_rad_s=a.imu_gyro_bias)
+    max_depth_m = LauvParams().max_depth_m
+    if a.start_depth > max_depth_m:
+        parser.error(f"argument --start-depth: must be <= {max_depth_m:g} m (the LAUV rating), got {a.start_depth:g}")
+    try:
+        server = ServerConfig(
+            host=a.listen.host, port=a.listen.port, mode=mode, speedup=speedup, allow_remote=a.allow_remote
+        )
+    except ValueError as exc:
+        parser.error(f"argument --listen/--speedup: {exc}")
+    return CliConfig(
+        map_spec=a.map,
+        start_east_m=a.start_east,
+        start_north_m=a.start_north,
+        start_heading_deg=a.start_heading_deg,
+        start_depth_m=a.start_depth,
+        dt_usec=a.dt,
+        seed=a.seed,
+        sysid=a.sysid,
+        include_truth=a.truth,
+        sonar=sonar,
+        imu=imu,
+        current_east_m_s=a.current_east,
+        current_north_m_s=a.current_north,
+        server=server,
+        log_level=a.log_level,
+    )
+
+
+def theta_from_heading_deg(heading_deg: float) -> float:
+    """Ground-station heading (from north, clockwise) -> the paper's theta (from east, ccw)."""
+    theta = math.radians(90.0 - heading_deg)
+    return (theta + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def default_start_en_m(bathymetry: BathymetryMap, map_spec: str) -> tuple[float, float]:
+    """A built-in map's experiment start, else the centre of the map's extent."""
+    key = map_spec.strip().lower()
+    if key in DEFAULT_START_EN_M:
+        return DEFAULT_START_EN_M[key]
+    e0, e1, n0, n1 = bathymetry.extent_m
+    return (0.5 * (e0 + e1), 0.5 * (n0 + n1))
+
+
+def sim_config(cli: CliConfig, bathymetry: BathymetryMap) -> SimConfig:
+    if cli.start_east_m is None or cli.start_north_m is None:
+        east, north = default_start_en_m(bathymetry, cli.map_spec)
+    else:
+        east, north = cli.start_east_m, cli.start_north_m
+    state = LauvState(
+        east_m=east, north_m=north, theta_rad=theta_from_heading_deg(cli.start_heading_deg),
+        u_m_s=0.0, v_m_s=0.0, r_rad_s=0.0, depth_m=cli.start_depth_m,
+    )
+    return SimConfig(
+        bathymetry=bathymetry,
+        initial_state=state,
+        dt_usec=cli.dt_usec,
+        seed=cli.seed,
+        sysid=cli.sysid,
+        include_truth=cli.include_truth,
+        imu=cli.imu,
+        sonar=cli.sonar,
+        current_east_m_s=cli.current_east_m_s,
+        current_north_m_s=cli.current_north_m_s,
+    )
+
+
+def main(sim: SimConfig, server: ServerConfig) -> int:
+    """Run the simulator until SIGINT/SIGTERM; returns the exit status."""
+    machine = LockstepMachine(FrameSimulator(sim))
+    map_name = sim.bathymetry.name
+
+    def ready(bound: BoundServer) -> None:
+        # The one line on stdout: launchers and tests wait for it (readiness by handshake).
+        print(f"LAUV-SIM READY {bound.url} sysid={sim.sysid} map={map_name}", flush=True)
+        st = sim.initial_state
+        log.info(
+            "serving %s on %s: start (%.1f, %.1f) m, heading %.1f deg from north, depth %.1f m, dt %.6g s, %s",
+            map_name, bound.url, st.east_m, st.north_m, math.degrees(math.pi / 2 - st.theta_rad) % 360.0,
+            st.depth_m, sim.dt_s, server.mode.value,
+        )
+
+    async def run() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await serve(machine, server, sysid=sim.sysid, on_ready=ready, stop=stop)
+
+    asyncio.run(run())
+    return 0
+
+
+def cli(argv: Sequence[str] | None = None) -> None:
+    """Console entry point ``lauv-sim``."""
+    parser = build_parser()
+    config = parse_config(argv, parser)
+    logging.basicConfig(
+        stream=sys.stderr, level=config.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        bathymetry = load_map(config.map_spec)
+    except MapError as exc:
+        parser.error(f"argument --map: {exc}")
+    try:
+        sim = sim_config(config, bathymetry)
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        status = main(sim, config.server)
+    except OSError as exc:  # e.g. the port is taken
+        log.error("cannot serve on %s:%d: %s", config.server.host, config.server.port, exc)
+        status = 1
+    sys.exit(status)
+
+
+if __name__ == "__main__":
+    cli()
