@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from autopilot.core import AutopilotConfig, AutopilotCore
+from autopilot.core import AutopilotConfig, AutopilotCore, ImuCalibration
+from mission.vehicle_interface import ActuatorCommand
 from mission.bathymetry import BathymetryMap
 from sim_vehicle.dynamics import LauvParams, LauvState
 from sim_vehicle.sensors import ImuNoise, SonarParams
@@ -25,6 +26,9 @@ class LoopSettings:
     max_time_s: float = 600.0
     snapshot_times_s: tuple[float, ...] = ()
     record_every: int = 1  # keep every n-th sample of the trajectory (all metrics use every sample)
+    # Before the run the vehicle rests this long at its start while the autopilot averages the
+    # IMU (bias alignment); not part of the run's time or metrics. 0 = no calibration.
+    calibration_s: float = 0.0
     sonar: SonarParams = field(default_factory=SonarParams)
     imu: ImuNoise = field(default_factory=ImuNoise)
     vehicle: LauvParams = field(default_factory=LauvParams)
@@ -54,6 +58,7 @@ class LoopResult:
     grounded: bool  # truth went over land / off the map / into the seafloor
     duration_s: float
     final_truth_en_m: tuple[float, float]
+    closest_to_goal_m: float  # closest approach of the truth to the last waypoint
 
 
 def run_closed_loop(
@@ -86,11 +91,18 @@ def run_closed_loop(
         imu=settings.imu,
     )
     core = AutopilotCore(config, bathymetry, np.random.default_rng(ap_seq))
+    dt = settings.dt_s
+    if settings.calibration_s > 0:
+        cal = ImuCalibration()
+        rest = ActuatorCommand(thrust_n=0.0, yaw_torque_n_m=0.0, depth_cmd_m=config.vehicle_depth_m)
+        for _ in range(int(round(settings.calibration_s / dt))):
+            cal.add(sim.step(rest, dt))
+        core.apply_calibration(cal, east_m=float(start[0]), north_m=float(start[1]), theta_rad=start_theta_rad)
+    t0 = sim.time_s
     # The known initial pose of the paper (a GPS fix before the dive); not the running truth.
     core.initialise(east_m=float(start[0]), north_m=float(start[1]), theta_rad=start_theta_rad)
     core.set_route(waypoints_en_m)
 
-    dt = settings.dt_s
     n_max = int(math.ceil(settings.max_time_s / dt))
     min_floor_m = config.vehicle_depth_m  # truth below this seafloor depth = collision
     snap_times = sorted(settings.snapshot_times_s)
@@ -104,6 +116,8 @@ def run_closed_loop(
     grounded = False
     prev = (initial.east_m, initial.north_m)
     err = 0.0
+    goal = np.asarray(waypoints_en_m, float)[-1]
+    closest = math.hypot(initial.east_m - goal[0], initial.north_m - goal[1])
 
     def record(t: float, st, est) -> None:
         times.append(t)
@@ -126,7 +140,8 @@ def run_closed_loop(
         max_err = max(max_err, err)
         path_len += math.hypot(st.east_m - prev[0], st.north_m - prev[1])
         prev = (st.east_m, st.north_m)
-        t = sample.time_s
+        closest = min(closest, math.hypot(st.east_m - goal[0], st.north_m - goal[1]))
+        t = sample.time_s - t0
         if k % settings.record_every == 0:
             record(t, st, est)
         while snap_times and t >= snap_times[0]:
@@ -156,4 +171,5 @@ def run_closed_loop(
         grounded=grounded,
         duration_s=t,
         final_truth_en_m=(st.east_m, st.north_m),
+        closest_to_goal_m=closest,
     )

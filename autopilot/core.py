@@ -9,7 +9,7 @@ MAVLink link (SITL); it never sees ground truth.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -19,15 +19,73 @@ from mission.bathymetry import BathymetryMap
 from mission.vehicle_interface import ActuatorCommand, SensorSample
 
 
+def terrain_nav_filter_params(**overrides) -> ParticleFilterParams:
+    """The filter configuration the autopilot flies with (validated by ``lauv-reproduce``).
+
+    The paper's particle count and resampling period, plus per-particle IMU bias states whose
+    prior comes from the rest calibration (:meth:`AutopilotCore.apply_calibration`); with the
+    biases modelled, the process noise can stay at the sensors' own noise (Table 1 gyro sigma,
+    a little above the accelerometer's) instead of being inflated to swallow the biases.
+    """
+    settings = dict(
+        n_particles=200,
+        resample_period=130,
+        estimate_imu_bias=True,
+        accel_noise_m_s2=0.02,
+        gyro_noise_rad_s=0.1,
+    )
+    settings.update(overrides)
+    return ParticleFilterParams(**settings)
+
+
 @dataclass(frozen=True, kw_only=True)
 class AutopilotConfig:
-    filter: ParticleFilterParams = field(default_factory=ParticleFilterParams)
+    filter: ParticleFilterParams = field(default_factory=terrain_nav_filter_params)
     guidance: GuidanceParams = field(default_factory=GuidanceParams)
     vehicle_depth_m: float = 20.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.vehicle_depth_m) and self.vehicle_depth_m >= 0):
             raise ValueError(f"vehicle_depth_m must be a non-negative number, got {self.vehicle_depth_m}")
+
+
+class ImuCalibration:
+    """Bias estimate from samples taken at rest (the alignment every INS does before a mission).
+
+    At rest the true body accelerations and yaw rate are zero, so the mean readings are the
+    biases; their standard errors say how well they are known.
+    """
+
+    def __init__(self) -> None:
+        self._n = 0
+        self._sum = np.zeros(3)
+        self._sum_sq = np.zeros(3)
+
+    def add(self, sample: SensorSample) -> None:
+        x = np.array([sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s])
+        if np.isfinite(x).all():
+            self._n += 1
+            self._sum += x
+            self._sum_sq += x * x
+
+    @property
+    def n_samples(self) -> int:
+        return self._n
+
+    def biases(self) -> tuple[float, float, float]:
+        """(accel_u_m_s2, accel_v_m_s2, gyro_rad_s) mean readings; zeros before any sample."""
+        if self._n == 0:
+            return (0.0, 0.0, 0.0)
+        m = self._sum / self._n
+        return (float(m[0]), float(m[1]), float(m[2]))
+
+    def standard_errors(self) -> tuple[float, float, float]:
+        if self._n < 2:
+            return (math.inf, math.inf, math.inf)
+        m = self._sum / self._n
+        var = np.maximum(self._sum_sq / self._n - m * m, 0.0) * self._n / (self._n - 1)
+        se = np.sqrt(var / self._n)
+        return (float(se[0]), float(se[1]), float(se[2]))
 
 
 class AutopilotCore:
@@ -40,6 +98,7 @@ class AutopilotCore:
         self._filter: ParticleFilter | None = None
         self._follower: WaypointFollower | None = None
         self._last_guidance: GuidanceOutput | None = None
+        self._imu_bias = (0.0, 0.0, 0.0)  # subtracted from every IMU reading
 
     @property
     def config(self) -> AutopilotConfig:
@@ -71,6 +130,36 @@ class AutopilotCore:
             rng=self._rng,
         )
 
+    @property
+    def imu_bias(self) -> tuple[float, float, float]:
+        return self._imu_bias
+
+    def set_imu_bias(self, accel_u_m_s2: float, accel_v_m_s2: float, gyro_rad_s: float) -> None:
+        """Correct every later IMU reading by these biases (from an :class:`ImuCalibration`)."""
+        bias = (float(accel_u_m_s2), float(accel_v_m_s2), float(gyro_rad_s))
+        if not all(math.isfinite(b) for b in bias):
+            raise ValueError(f"IMU biases must be finite, got {bias}")
+        self._imu_bias = bias
+
+    def apply_calibration(self, calibration: ImuCalibration, *, east_m: float, north_m: float, theta_rad: float) -> None:
+        """Correct the IMU by a rest calibration and restart the filter at the (unchanged) pose.
+
+        The readings are corrected by the measured biases from now on; when the filter carries
+        bias states they then model the *residual* bias, whose prior spread is the calibration's
+        standard error (inflated by 1.5 for the bias's slow wander).
+        """
+        if calibration.n_samples < 2:
+            raise ValueError("IMU calibration needs at least two samples at rest")
+        self.set_imu_bias(*calibration.biases())
+        se_u, se_v, se_g = calibration.standard_errors()
+        self.filter.reset(
+            east_m,
+            north_m,
+            theta_rad,
+            sigma_accel_bias_m_s2=1.5 * max(se_u, se_v),
+            sigma_gyro_bias_rad_s=1.5 * se_g,
+        )
+
     def set_route(self, waypoints_en_m) -> None:
         self._follower = WaypointFollower(waypoints_en_m, self._config.guidance)
 
@@ -79,6 +168,14 @@ class AutopilotCore:
 
     def step(self, sample: SensorSample, dt_s: float) -> ActuatorCommand:
         """Fuse one sensor sample (covering the last ``dt_s``) and return the next command."""
+        bu, bv, bg = self._imu_bias
+        if bu or bv or bg:
+            sample = replace(
+                sample,
+                accel_u_m_s2=sample.accel_u_m_s2 - bu,
+                accel_v_m_s2=sample.accel_v_m_s2 - bv,
+                gyro_r_rad_s=sample.gyro_r_rad_s - bg,
+            )
         self.filter.step(sample, dt_s)
         return self.command(sample.gyro_r_rad_s)
 

@@ -161,10 +161,9 @@ class WaypointFollower:
         dist_wp = float(np.hypot(*(b - pos)))
         to_target = target - pos
         desired_theta = math.atan2(to_target[1], to_target[0]) if np.hypot(*to_target) > 1e-9 else theta_rad
-        # Slow down on the last approach so the vehicle does not orbit the final waypoint.
+        # No slow-down on the final approach: fin authority scales with u^2, so a slow vehicle
+        # cannot turn and ends up orbiting the waypoint it is trying to reach.
         speed = p.cruise_speed_m_s
-        if self._index == len(self._wps) - 1:
-            speed = min(speed, max(0.3, dist_wp / (2.0 * p.lookahead_m) * p.cruise_speed_m_s))
         thrust = self.thrust_for_speed_n(speed)
         if p.speed_feedback_gain_n_s_m > 0 and math.isfinite(speed_estimate_m_s):
             thrust += p.speed_feedback_gain_n_s_m * (speed - speed_estimate_m_s)
@@ -196,9 +195,13 @@ class WaypointFollower:
             seg = b - a
             seg_len = float(np.hypot(*seg))
             reached = float(np.hypot(*(b - pos))) <= p.acceptance_radius_m
-            if not reached and seg_len > 1e-9 and self._index < len(self._wps) - 1:
-                # Intermediate waypoints also count as passed once the projection is beyond them.
-                reached = float((pos - a) @ seg) / seg_len >= seg_len
+            if not reached and seg_len > 1e-9:
+                # A waypoint also counts once the along-track projection is past it and the
+                # vehicle is close to the track: turning back to hit a radius smaller than the
+                # turning circle would only make it orbit.
+                along = float((pos - a) @ seg) / seg_len
+                cross = abs(float(seg[0] * (pos - a)[1] - seg[1] * (pos - a)[0])) / seg_len
+                reached = along >= seg_len and cross <= max(p.lookahead_m, p.acceptance_radius_m)
             if not reached:
                 return
             if self._index == len(self._wps) - 1:

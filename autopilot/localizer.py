@@ -51,10 +51,20 @@ __all__ = [
     "ParticleFilterParams",
 ]
 
-# Rows of the [5, M] structure-of-arrays particle block.
-EAST, NORTH, THETA, U, V = range(5)
-STATE_NAMES: tuple[str, ...] = ("east_m", "north_m", "theta_rad", "u_m_s", "v_m_s")
-_STATE_DIM = len(STATE_NAMES)
+# Rows of the [D, M] structure-of-arrays particle block: the navigation state, then (when
+# ``estimate_imu_bias``) the IMU biases of each particle's hypothesis.
+EAST, NORTH, THETA, U, V, BIAS_AU, BIAS_AV, BIAS_G = range(8)
+STATE_NAMES: tuple[str, ...] = (
+    "east_m",
+    "north_m",
+    "theta_rad",
+    "u_m_s",
+    "v_m_s",
+    "accel_bias_u_m_s2",
+    "accel_bias_v_m_s2",
+    "gyro_bias_rad_s",
+)
+_NAV_DIM = 5
 _DTYPES = {"float64": np.float64, "float32": np.float32}
 
 
@@ -122,6 +132,19 @@ class ParticleFilterParams:
     # sample, then the velocities (eq. 11 order, explicit Euler: a sample's IMU reading is the
     # acceleration over the interval that ends at it). True: velocities first (semi-implicit).
     use_updated_velocity: bool = False
+    # IMU bias estimation (beyond the paper). Table 1's means are biases (0.01 m/s^2, 0.01 rad/s)
+    # that nothing in the paper's filter estimates: integrated, they make the dead reckoning
+    # drift quadratically (0.005 t^2 m and 0.01 t rad), far faster than the noise does. With
+    # this on, every particle also carries its own accelerometer (u, v) and gyro biases, drawn
+    # around ``initial_*_bias`` at reset and slowly random-walking; the terrain then selects
+    # the particles whose biases explain the sonar, and dead reckoning after an informative
+    # stretch runs on calibrated rates (the same idea as the bias states of an INS error
+    # filter). Off = the paper's filter.
+    estimate_imu_bias: bool = False
+    init_sigma_accel_bias_m_s2: float = 0.015
+    init_sigma_gyro_bias_rad_s: float = 0.015
+    accel_bias_walk_m_s2: float = 2e-5  # per sample
+    gyro_bias_walk_rad_s: float = 2e-5  # per sample
     dtype: str = "float64"  # or "float32" (halves memory; the random stream is the same)
 
     def __post_init__(self) -> None:
@@ -141,6 +164,10 @@ class ParticleFilterParams:
             "position_noise_m",
             "roughening_k",
             "min_ess_fraction",
+            "init_sigma_accel_bias_m_s2",
+            "init_sigma_gyro_bias_rad_s",
+            "accel_bias_walk_m_s2",
+            "gyro_bias_walk_rad_s",
         ):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and math.isfinite(value) and value >= 0):
@@ -188,6 +215,10 @@ class NavEstimate:
     spread_m: float  # 2 * sqrt(largest eigenvalue of covariance_en_m2)
     localised: bool
     samples_since_resample: int
+    # Estimated IMU biases (0 when the filter does not estimate them).
+    accel_bias_u_m_s2: float = 0.0
+    accel_bias_v_m_s2: float = 0.0
+    gyro_bias_rad_s: float = 0.0
 
 
 class ParticleFilter:
@@ -221,7 +252,8 @@ class ParticleFilter:
         self._dtype = np.dtype(_DTYPES[params.dtype])
         self._resample = get_scheme(params.scheme)
         m = params.n_particles
-        self._x = np.empty((_STATE_DIM, m), dtype=self._dtype)
+        self._dim = len(STATE_NAMES) if params.estimate_imu_bias else _NAV_DIM
+        self._x = np.empty((self._dim, m), dtype=self._dtype)
         self._log_w = np.zeros(m, dtype=np.float64)
         self._samples_since_resample = 0
         self._ess_collapsed = False
@@ -246,7 +278,8 @@ class ParticleFilter:
 
     @property
     def particles(self) -> np.ndarray:
-        """Read-only live [5, M] view of the particle states (rows EAST, NORTH, THETA, U, V).
+        """Read-only live [D, M] view of the particle states (rows EAST, NORTH, THETA, U, V, then
+        BIAS_AU, BIAS_AV, BIAS_G when biases are estimated).
 
         It follows the filter (copy it to keep a snapshot); heading is unwrapped.
         """
@@ -281,8 +314,16 @@ class ParticleFilter:
         v_m_s: float = 0.0,
         sigma_east_m: float | None = None,
         sigma_north_m: float | None = None,
+        accel_bias_m_s2: tuple[float, float] = (0.0, 0.0),
+        gyro_bias_rad_s: float = 0.0,
+        sigma_accel_bias_m_s2: float | None = None,
+        sigma_gyro_bias_rad_s: float | None = None,
     ) -> None:
         """Re-draw every particle around a fix (paper step 1) and make the weights uniform.
+
+        ``accel_bias_m_s2`` (u, v) and ``gyro_bias_rad_s`` centre the bias states and the
+        ``sigma_*_bias`` arguments override their prior spread (e.g. with the standard errors of
+        a calibration taken at rest); ignored unless the filter estimates biases.
 
         ``sigma_east_m``/``sigma_north_m`` override the parameters' initial spread, e.g. with a
         GPS fix's horizontal accuracy; the other spreads come from the parameters.
@@ -308,10 +349,21 @@ class ParticleFilter:
         for name, sigma in (("sigma_east_m", sigmas[EAST]), ("sigma_north_m", sigmas[NORTH])):
             if not (math.isfinite(sigma) and sigma >= 0):
                 raise ValueError(f"reset: {name} must be finite and >= 0, got {sigma!r}")
-        mean = np.array([east_m, north_m, float(_wrap_angle(theta_rad)), u_m_s, v_m_s])
+        mean_list = [east_m, north_m, float(_wrap_angle(theta_rad)), u_m_s, v_m_s]
+        if self._dim > _NAV_DIM:
+            biases = (float(accel_bias_m_s2[0]), float(accel_bias_m_s2[1]), float(gyro_bias_rad_s))
+            if not all(math.isfinite(b) for b in biases):
+                raise ValueError(f"reset: biases must be finite, got {biases!r}")
+            mean_list += list(biases)
+            sa = p.init_sigma_accel_bias_m_s2 if sigma_accel_bias_m_s2 is None else sigma_accel_bias_m_s2
+            sg = p.init_sigma_gyro_bias_rad_s if sigma_gyro_bias_rad_s is None else sigma_gyro_bias_rad_s
+            if not (math.isfinite(sa) and sa >= 0 and math.isfinite(sg) and sg >= 0):
+                raise ValueError(f"reset: bias sigmas must be finite and >= 0, got {sa!r}, {sg!r}")
+            sigmas += [sa, sa, sg]
+        mean = np.array(mean_list)
         # Drawn in float64 whatever the storage dtype, so float32 and float64 filters given the
         # same seed consume the same random numbers.
-        draws = self._rng.standard_normal((_STATE_DIM, self.n_particles))
+        draws = self._rng.standard_normal((self._dim, self.n_particles))
         self._x[...] = mean[:, None] + np.asarray(sigmas)[:, None] * draws
         self._log_w.fill(0.0)
         self._samples_since_resample = 0
@@ -368,9 +420,19 @@ class ParticleFilter:
         """Velocities and heading: measured rate plus each particle's own noise, times dt."""
         p = self._params
         x = self._x
-        x[U] += dt_s * accel_u_m_s2
-        x[V] += dt_s * accel_v_m_s2
-        x[THETA] += dt_s * gyro_r_rad_s
+        if self._dim > _NAV_DIM:
+            # Each particle corrects the readings with its own bias hypothesis.
+            x[U] += dt_s * (accel_u_m_s2 - x[BIAS_AU])
+            x[V] += dt_s * (accel_v_m_s2 - x[BIAS_AV])
+            x[THETA] += dt_s * (gyro_r_rad_s - x[BIAS_G])
+            if p.accel_bias_walk_m_s2 > 0:
+                x[BIAS_AU:BIAS_AV + 1] += p.accel_bias_walk_m_s2 * self._rng.standard_normal((2, self.n_particles))
+            if p.gyro_bias_walk_rad_s > 0:
+                x[BIAS_G] += p.gyro_bias_walk_rad_s * self._rng.standard_normal(self.n_particles)
+        else:
+            x[U] += dt_s * accel_u_m_s2
+            x[V] += dt_s * accel_v_m_s2
+            x[THETA] += dt_s * gyro_r_rad_s
         # Noise rows are drawn only for non-zero sigmas (a zero sigma is an exact model), and
         # always in float64 so that the stream does not depend on the storage dtype.
         if p.accel_noise_m_s2 > 0:
@@ -441,8 +503,8 @@ class ParticleFilter:
         """Gordon et al. (1993) roughening: sigma_j = K * E_j * M^(-1/d) for each state j."""
         m = self.n_particles
         spread = self._x.max(axis=1).astype(np.float64) - self._x.min(axis=1)
-        sigma = self._params.roughening_k * spread * m ** (-1.0 / _STATE_DIM)
-        self._x += sigma[:, None] * self._rng.standard_normal((_STATE_DIM, m))
+        sigma = self._params.roughening_k * spread * m ** (-1.0 / self._dim)
+        self._x += sigma[:, None] * self._rng.standard_normal((self._dim, m))
 
     def step(self, sample: SensorSample, dt_s: float) -> bool:
         """predict + update + maybe_resample for one sensor sample; True if it resampled.
@@ -496,7 +558,15 @@ class ParticleFilter:
                 ess,
             )
             self._was_localised = localised
+        biases = {}
+        if self._dim > _NAV_DIM:
+            biases = dict(
+                accel_bias_u_m_s2=float(w @ x[BIAS_AU]),
+                accel_bias_v_m_s2=float(w @ x[BIAS_AV]),
+                gyro_bias_rad_s=float(w @ x[BIAS_G]),
+            )
         return NavEstimate(
+            **biases,
             east_m=east,
             north_m=north,
             theta_rad=float(_wrap_angle(theta)),

@@ -1,15 +1,19 @@
 """The built-in maps: the paper's toy seafloor and a real Salish Sea grid.
 
-``toy`` (França et al. 2015, Fig. 2): 81 x 46 nodes of 1 m (east 0..80 m, north 0..45 m; node
-(row=y, col=x) at east = x m, north = y m), a flat floor at 30 m with two Gaussian bumps
-``depth = 30 - 6 exp(-r^2 / (2 * 5^2))`` centred at (east, north) = (32, 38) m and (54, 5) m.
-The centres were chosen (by computing ``terrain_variation`` on the grid) so that:
+``toy`` (França et al. 2015, Fig. 2): a flat floor at 30 m with two bumps, 1 m cells, 81 x 70
+nodes (east 0..80 m, north -15..54 m; node (row, col) at east = col m, north = row - 15 m, so the
+paper's cell (x, y) is the point east = x m, north = y m). Each bump is a raised cosine
+``depth = 30 - 6 * (1 + cos(pi r / 14)) / 2`` for r < 14 m (flat beyond), centred at
+(east, north) = (25, 33) m and (50, 7) m: 15.4 m either side of the straight line from
+start (15, 15) to goal (60, 25), at 30 % and 70 % of its length. A raised cosine rather than a
+Gaussian because its slope ends exactly at r = 14 m, so:
 
-- the straight segment from start (15, 15) to goal (60, 25) crosses only cells with M_I < 0.016
-  (every corner node of every cell it touches; the bound asked for is 0.05);
+- the straight segment from start to goal crosses only flat floor (M_I < 0.025 on every corner
+  of every cell it touches; the central differences of its outermost cells just reach the rim),
+  as the paper's Fig. 3 requires;
 - one bump lies north and one south of that line, both in the middle half in east, and their
-  informative regions (M_I > 0.3) come within 7.6 m (north) and 7.1 m (south) of the segment:
-  a short detour the planner should find worth taking;
+  informative rings (M_I > 0.3, 1.4 m < r < 12.6 m) come within 3 m of it: an S-shaped detour over
+  both bumps costs about 15 % more length, which the planner takes (paper Fig. 4);
 - the shallowest point is 24 m deep: a vehicle at 20 m depth with 2 m clearance passes over.
 
 ``salish-sea``: matplotlib's sample ``topobathy.npz`` (topography and bathymetry of the Salish
@@ -43,12 +47,13 @@ from mission.map_io import regrid_geographic
 TOY_ORIGIN_LAT_DEG = 41.15  # at sea off Leixões (Porto), the LAUV's home waters
 TOY_ORIGIN_LON_DEG = -8.75
 TOY_COLS = 81  # east 0..80 m
-TOY_ROWS = 46  # north 0..45 m
+TOY_ROWS = 70  # north -15..54 m
+TOY_NORTH0_M = -15.0
 TOY_CELL_M = 1.0
 TOY_FLOOR_DEPTH_M = 30.0
 TOY_BUMP_HEIGHT_M = 6.0
-TOY_BUMP_SIGMA_M = 5.0
-TOY_BUMP_CENTRES_EN_M: tuple[tuple[float, float], ...] = ((32.0, 38.0), (54.0, 5.0))
+TOY_BUMP_RADIUS_M = 14.0
+TOY_BUMP_CENTRES_EN_M: tuple[tuple[float, float], ...] = ((25.0, 33.0), (50.0, 7.0))
 TOY_START_EN_M = (15.0, 15.0)
 TOY_GOAL_EN_M = (60.0, 25.0)
 
@@ -62,19 +67,22 @@ SALISH_SAMPLE_DATA = "topobathy.npz"
 @functools.lru_cache(maxsize=None)
 def toy_map() -> BathymetryMap:
     """The paper's Fig. 2 seafloor (see the module docstring for the exact design)."""
-    east_m, north_m = np.meshgrid(np.arange(TOY_COLS) * TOY_CELL_M, np.arange(TOY_ROWS) * TOY_CELL_M)
+    east_m, north_m = np.meshgrid(
+        np.arange(TOY_COLS) * TOY_CELL_M, TOY_NORTH0_M + np.arange(TOY_ROWS) * TOY_CELL_M
+    )
     depth_m = np.full(east_m.shape, TOY_FLOOR_DEPTH_M)
     for ce, cn in TOY_BUMP_CENTRES_EN_M:
-        r2 = (east_m - ce) ** 2 + (north_m - cn) ** 2
-        depth_m -= TOY_BUMP_HEIGHT_M * np.exp(-r2 / (2.0 * TOY_BUMP_SIGMA_M**2))
+        r = np.hypot(east_m - ce, north_m - cn)
+        bump = 0.5 * TOY_BUMP_HEIGHT_M * (1.0 + np.cos(np.pi * np.minimum(r, TOY_BUMP_RADIUS_M) / TOY_BUMP_RADIUS_M))
+        depth_m -= bump
     return BathymetryMap(
         depth_m=depth_m,
         cell_m=TOY_CELL_M,
         georef=Georeference.local_tangent(TOY_ORIGIN_LAT_DEG, TOY_ORIGIN_LON_DEG),
         east0_m=0.0,
-        north0_m=0.0,
+        north0_m=TOY_NORTH0_M,
         name="toy",
-        source="built-in: França et al. 2015 Fig. 2 (flat floor, two Gaussian bumps)",
+        source="built-in: França et al. 2015 Fig. 2 (flat floor, two raised-cosine bumps)",
     )
 
 

@@ -38,11 +38,12 @@ def toy():
 
 
 def test_toy_layout(toy):
-    assert toy.shape == (46, 81) and toy.cell_m == 1.0
-    assert toy.extent_m == (0.0, 80.0, 0.0, 45.0)
-    assert toy.cell_center(15, 15) == (15.0, 15.0)  # the paper's cell (15, 15)
-    assert toy.nearest_cell(60.0, 25.0) == (25, 60)
-    assert toy.depth_m[45, 80] == pytest.approx(30.0, abs=1e-4)  # flat floor far from the bumps
+    assert toy.shape == (70, 81) and toy.cell_m == 1.0
+    assert toy.extent_m == (0.0, 80.0, -15.0, 54.0)
+    assert toy.cell_center(30, 15) == (15.0, 15.0)  # the paper's cell (15, 15)
+    assert toy.nearest_cell(60.0, 25.0) == (40, 60)
+    assert toy.depth_m[69, 80] == 30.0  # flat floor far from the bumps
+    assert toy.depth_at(15.0, 15.0) == 30.0 and toy.depth_at(60.0, 25.0) == 30.0
     east, north = toy.to_local(bm.TOY_ORIGIN_LAT_DEG, bm.TOY_ORIGIN_LON_DEG)
     assert float(east) == pytest.approx(0.0, abs=1e-9) and float(north) == pytest.approx(0.0, abs=1e-9)
     assert bm.TOY_START_EN_M == (15.0, 15.0) and bm.TOY_GOAL_EN_M == (60.0, 25.0)
@@ -56,9 +57,9 @@ def test_toy_bumps_are_where_documented(toy):
 def test_toy_a_straight_line_crosses_flat_floor_only(toy):
     # Every corner node of every cell the segment touches: M_I < 0.05.
     east, north = segment_points(bm.TOY_START_EN_M, bm.TOY_GOAL_EN_M)
-    col0, row0 = np.floor(east).astype(int), np.floor(north).astype(int)
+    col0, row0 = np.floor(east).astype(int), np.floor(north - bm.TOY_NORTH0_M).astype(int)
     mi = toy.terrain_variation
-    corners = [mi[np.minimum(row0 + dr, 45), np.minimum(col0 + dc, 80)] for dr in (0, 1) for dc in (0, 1)]
+    corners = [mi[np.minimum(row0 + dr, 69), np.minimum(col0 + dc, 80)] for dr in (0, 1) for dc in (0, 1)]
     assert np.max(corners) < 0.05
 
 
@@ -76,7 +77,7 @@ def test_toy_bumps_are_central_one_each_side_and_worth_a_detour(toy):
     side = side_of_line(east, north, start, goal)
     for s in (-1.0, 1.0):
         nearest = dist[side == s].min()
-        assert 4.0 <= nearest <= 12.0, f"informative region on side {s} is {nearest:.1f} m away"
+        assert 1.5 <= nearest <= 6.0, f"informative region on side {s} is {nearest:.1f} m away"
 
 
 def test_toy_bumps_leave_clearance(toy):

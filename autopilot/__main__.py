@@ -1,0 +1,147 @@
+"""``lauv-autopilot``: the terrain-navigation autopilot as a MAVLink vehicle in front of ``lauv-sim``.
+
+Arguments are parsed here into a frozen :class:`~autopilot.service.config.ServiceConfig` and
+handed to :func:`autopilot.service.service.main`. Once every socket is bound and the first
+sensor frame has arrived, exactly one line goes to stdout:
+
+    LAUV-AUTOPILOT READY gcs=udpin://127.0.0.1:<port>,udpout://127.0.0.1:14550 sim=udp://HOST:PORT sysid=N
+
+Logs go to stderr. SIGINT / SIGTERM stop it (exit status 0). See ``docs/autopilot.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from autopilot.service.config import DEFAULT_GCS_URLS, GCS_FAILSAFE_ACTIONS, ServiceConfig, default_state_dir
+from autopilot.service.links import LinkUrl, LinkUrlError, parse_link_url
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
+def _int_in(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {text!r}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lauv-autopilot",
+        description=(
+            "Terrain-navigation autopilot (particle filter on bathymetry, localization-aware planner) "
+            "as a MAVLink 2 submarine, driving lauv-sim over the HIL lockstep protocol. Prints "
+            "'LAUV-AUTOPILOT READY gcs=... sim=... sysid=N' once bound and the first sensor frame arrived."
+        ),
+    )
+    p.add_argument("--sim", required=True, metavar="udp://HOST:PORT", help="the simulator (its READY line's URL)")
+    p.add_argument("--gcs", action="append", metavar="URL",
+                   help="ground-station link, repeatable: udpin://HOST:PORT (listen, answer whoever talks; "
+                        "port 0 = OS-chosen) or udpout://HOST:PORT (send to a listening GCS) "
+                        f"(default: {' and '.join(DEFAULT_GCS_URLS)}, as PX4 SITL)")
+    p.add_argument("--allow-remote", action="store_true", help="allow non-loopback addresses")
+    p.add_argument("--map", default="toy", metavar="NAME|FILE", help="bathymetry map (default toy; must match the sim's)")
+    p.add_argument("--sysid", type=_int_in(1, 255), default=1, metavar="N", help="MAVLink system id (default 1)")
+    p.add_argument("--state-dir", type=Path, default=None, metavar="DIR",
+                   help=f"parameters and logs (default {default_state_dir()})")
+    p.add_argument("--tlog", type=Path, default=None, metavar="FILE", help="telemetry log (default: in --state-dir)")
+    p.add_argument("--particles", type=_int_in(10, 20000), default=None, metavar="N",
+                   help="particles M (parameter PF_PARTICLES; default stored value or 200)")
+    p.add_argument("--seed", type=_int_in(0, 2**63 - 1), default=None, metavar="N",
+                   help="random seed of the particle filter (default: fresh entropy, logged)")
+    p.add_argument("--vehicle-depth", type=_non_negative, default=None, metavar="M",
+                   help="mission depth (parameter NAV_DEPTH; default stored value or 20)")
+    p.add_argument("--gcs-failsafe", choices=GCS_FAILSAFE_ACTIONS, default=None,
+                   help="on ground-station loss (parameter FS_GCS_ENABLE; default stored value or continue)")
+    p.add_argument("--gcs-timeout", type=_positive, default=None, metavar="S",
+                   help="ground-station loss after S s without HEARTBEAT (FS_GCS_TIMEOUT; default 5)")
+    p.add_argument("--sim-timeout", type=_positive, default=None, metavar="S",
+                   help="simulator loss after S s (wall clock) without a frame (FS_SIM_TIMEOUT; default 2)")
+    timing = p.add_mutually_exclusive_group()
+    timing.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                        help="step the simulator frame by frame (default; the simulator must run --lockstep)")
+    timing.add_argument("--realtime", dest="lockstep", action="store_false",
+                        help="answer a free-running simulator (lauv-sim --realtime)")
+    p.add_argument("--log-level", default="INFO", type=str.upper,
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"], help="stderr log level (default INFO)")
+    return p
+
+
+def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | None = None) -> tuple[ServiceConfig, str]:
+    """Arguments -> (ServiceConfig, log level); invalid values exit 2 through ``parser.error``."""
+    parser = parser or build_parser()
+    a = parser.parse_args(argv)
+    try:
+        sim = parse_link_url(a.sim, schemes=("udp",), allow_remote=a.allow_remote)
+    except LinkUrlError as exc:
+        parser.error(f"argument --sim: {exc}")
+    gcs: list[LinkUrl] = []
+    for text in a.gcs or DEFAULT_GCS_URLS:
+        try:
+            gcs.append(parse_link_url(text, schemes=("udpin", "udpout"), allow_remote=a.allow_remote))
+        except LinkUrlError as exc:
+            parser.error(f"argument --gcs: {exc}")
+    try:
+        config = ServiceConfig(
+            sim=sim,
+            gcs=tuple(gcs),
+            map_spec=a.map,
+            state_dir=a.state_dir if a.state_dir is not None else default_state_dir(),
+            tlog_path=a.tlog,
+            seed=a.seed,
+            lockstep=a.lockstep,
+            allow_remote=a.allow_remote,
+            sysid=a.sysid,
+            particles=a.particles,
+            vehicle_depth_m=a.vehicle_depth,
+            gcs_failsafe=a.gcs_failsafe,
+            gcs_timeout_s=a.gcs_timeout,
+            sim_timeout_s=a.sim_timeout,
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    return config, a.log_level
+
+
+def cli(argv: Sequence[str] | None = None) -> None:
+    """Console entry point ``lauv-autopilot``."""
+    config, level = parse_config(argv)
+    logging.basicConfig(stream=sys.stderr, level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from autopilot.service.service import main
+
+    sys.exit(main(config))
+
+
+if __name__ == "__main__":
+    cli()

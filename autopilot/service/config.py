@@ -1,0 +1,77 @@
+"""The service's configuration: frozen, validated, built from the command line in ``__main__``."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from autopilot.service.links import LinkUrl, LinkUrlError
+
+DEFAULT_GCS_URLS = ("udpout://127.0.0.1:14550", "udpin://127.0.0.1:0")  # as PX4 SITL
+GCS_FAILSAFE_ACTIONS = ("continue", "surface")
+
+
+def default_state_dir() -> Path:
+    """Per-user state directory ($XDG_STATE_HOME/lauv-autopilot, else ~/.local/state/...)."""
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+    return Path(base) / "lauv-autopilot"
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServiceConfig:
+    sim: LinkUrl
+    gcs: tuple[LinkUrl, ...]
+    map_spec: str = "toy"
+    state_dir: Path
+    tlog_path: Path | None = None  # None = <state_dir>/<timestamp>.tlog
+    seed: int | None = None  # None = fresh OS entropy (logged, so a run can be replayed)
+    lockstep: bool = True
+    allow_remote: bool = False
+    # Command-line values of parameters (None = the stored or default value).
+    sysid: int = 1
+    particles: int | None = None
+    vehicle_depth_m: float | None = None
+    gcs_failsafe: str | None = None
+    gcs_timeout_s: float | None = None
+    sim_timeout_s: float | None = None
+    retransmit_s: float = 0.02  # lockstep: resend an unanswered actuator frame after this
+    keepalive_s: float = 0.1  # resend period while holding or while the simulator is lost
+    max_gcs_peers_per_link: int = 8
+    gcs_peer_expiry_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if self.sim.scheme != "udp":
+            raise LinkUrlError(f"--sim must be udp://HOST:PORT, got {self.sim}")
+        for url in self.gcs:
+            if url.scheme not in ("udpin", "udpout"):
+                raise LinkUrlError(f"--gcs must be udpin:// or udpout://, got {url}")
+        for url in (self.sim, *self.gcs):
+            if not self.allow_remote and not url.is_loopback:
+                raise LinkUrlError(f"{url}: not a loopback address (use --allow-remote to permit it)")
+        if not 1 <= self.sysid <= 255:
+            raise ValueError(f"sysid must be in 1..255, got {self.sysid}")
+        if self.gcs_failsafe is not None and self.gcs_failsafe not in GCS_FAILSAFE_ACTIONS:
+            raise ValueError(f"gcs_failsafe must be one of {GCS_FAILSAFE_ACTIONS}, got {self.gcs_failsafe!r}")
+        if self.seed is not None and not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed must be in 0..2^63-1, got {self.seed}")
+        for name in ("retransmit_s", "keepalive_s", "gcs_peer_expiry_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+
+    def param_overrides(self) -> dict[str, float]:
+        """Parameters given on the command line (they win over stored values for this run)."""
+        out: dict[str, float] = {"SYSID_THISMAV": float(self.sysid)}
+        if self.particles is not None:
+            out["PF_PARTICLES"] = float(self.particles)
+        if self.vehicle_depth_m is not None:
+            out["NAV_DEPTH"] = self.vehicle_depth_m
+        if self.gcs_failsafe is not None:
+            out["FS_GCS_ENABLE"] = float(GCS_FAILSAFE_ACTIONS.index(self.gcs_failsafe))
+        if self.gcs_timeout_s is not None:
+            out["FS_GCS_TIMEOUT"] = self.gcs_timeout_s
+        if self.sim_timeout_s is not None:
+            out["FS_SIM_TIMEOUT"] = self.sim_timeout_s
+        return out

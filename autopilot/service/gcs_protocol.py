@@ -1,0 +1,350 @@
+"""What each ground-station message does (sans-I/O): messages in, replies and actions out.
+
+:class:`GcsProtocol` decodes and validates; the vehicle behind it is a :class:`VehicleControl`
+(the service). Replies are returned, never sent, so the whole protocol runs in memory in tests.
+
+Addressing: a message with a ``target_system`` other than ours or 0 (broadcast) is ignored, as
+is one for a ``target_component`` other than 1 (the autopilot) or 0.
+
+Commands (COMMAND_LONG, and COMMAND_INT with x/y in degE7), each answered by one COMMAND_ACK
+to the sender:
+
+=====  ==============================  ============================================================
+400    COMPONENT_ARM_DISARM            p1 1 arm / 0 disarm; p2 21196 forces; TEMPORARILY_REJECTED
+                                       while the pre-arm check fails
+176    DO_SET_MODE                     p1 must have MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2 = ArduSub
+                                       custom mode (MANUAL 19, GUIDED 4, AUTO 3, SURFACE 9);
+                                       PX4-style main/sub modes (p3) are not accepted
+512    REQUEST_MESSAGE                 p1 = message id: ACK then the message
+520    REQUEST_AUTOPILOT_CAPABILITIES  p1 = 1: ACK then AUTOPILOT_VERSION (deprecated form)
+511    SET_MESSAGE_INTERVAL            p1 = id, p2 = us (0 default, -1 off), for the sender's link
+192    DO_REPOSITION                   goal at x/y (lat/lon), z = altitude (-depth; NaN = NAV_DEPTH);
+                                       p2 bit 0 switches to GUIDED; DENIED for a goal that cannot be
+                                       flown (STATUSTEXT says why), TEMPORARILY_REJECTED outside GUIDED
+other  -                               UNSUPPORTED
+=====  ==============================  ============================================================
+
+A used parameter that is NaN or out of range -> DENIED (pymavlink 2.4.50's common dialect has
+no MAV_RESULT_INVALID). Also: SET_MODE (acked as DO_SET_MODE, as ArduPilot does),
+SET_POSITION_TARGET_GLOBAL_INT / _LOCAL_NED (GUIDED goals; no ACK exists, so a refusal is a
+STATUSTEXT and the previous goal is kept), MANUAL_CONTROL, PARAM_*, HEARTBEAT (GCS liveness),
+MISSION_REQUEST_LIST -> MISSION_COUNT 0, MISSION_COUNT (upload) -> MISSION_ACK UNSUPPORTED,
+MISSION_CLEAR_ALL -> MISSION_ACK ACCEPTED. Anything else is ignored.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot.service.commander import ARM_FORCE_MAGIC, Mode, Outcome
+from autopilot.service.mavlink_peer import AUTOPILOT_COMPONENT_ID
+from autopilot.service.params import ParamProtocol
+from autopilot.service.ratelimit import RateLimitedLog
+
+log = logging.getLogger(__name__)
+
+SEV_INFO = mavlink.MAV_SEVERITY_INFO
+SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED = mavlink.MAV_RESULT_DENIED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+
+_POS_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+_Z_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+_GLOBAL_FRAMES = (
+    mavlink.MAV_FRAME_GLOBAL,
+    mavlink.MAV_FRAME_GLOBAL_INT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+)
+_REPOSITION_CHANGE_MODE = 1  # MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+
+
+class VehicleControl(Protocol):
+    """What the protocol can ask of the vehicle (implemented by the service)."""
+
+    sysid: int
+
+    def arm(self, *, force: bool) -> Outcome: ...
+    def disarm(self) -> Outcome: ...
+    def set_mode(self, number: float) -> Outcome: ...
+    @property
+    def mode(self) -> Mode: ...
+    def set_goal(self, east_m: float, north_m: float, depth_m: float | None) -> str | None:
+        """Plan and fly to the goal; None if accepted, else why not (the old goal is kept)."""
+    def goal_is_current(self, east_m: float, north_m: float, depth_m: float | None) -> bool: ...
+    def to_local(self, lat_deg: float, lon_deg: float) -> tuple[float, float]: ...
+    def estimate_en_m(self) -> tuple[float, float] | None: ...
+    def manual_input(self, x: int, y: int, z: int, r: int) -> None: ...
+    def gcs_heartbeat(self) -> None: ...
+    def build_message(self, msg_id: int) -> mavlink.MAVLink_message | None | str:
+        """The message, None if not available yet, or a reason string if not supported."""
+    def set_message_interval(self, peer: object, msg_id: int, interval_us: float) -> str | None: ...
+
+
+@dataclass
+class Replies:
+    to_sender: list[mavlink.MAVLink_message] = field(default_factory=list)
+    broadcast: list[mavlink.MAVLink_message] = field(default_factory=list)
+    texts: list[tuple[int, str]] = field(default_factory=list)
+
+
+def _finite(*values: float) -> bool:
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+
+
+def _is_int(value: float) -> bool:
+    return _finite(value) and value == int(value)
+
+
+class GcsProtocol:
+    """Dispatch of ground-station messages (module docstring)."""
+
+    def __init__(self, vehicle: VehicleControl, params: ParamProtocol) -> None:
+        self._vehicle = vehicle
+        self._params = params
+        self._ratelog = RateLimitedLog(log)
+        self._handlers = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self._command_long,
+            mavlink.MAVLINK_MSG_ID_COMMAND_INT: self._command_int,
+            mavlink.MAVLINK_MSG_ID_SET_MODE: self._set_mode_msg,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._target_global,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._target_local,
+            mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL: self._manual_control,
+            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._param,
+            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._param,
+            mavlink.MAVLINK_MSG_ID_PARAM_SET: self._param,
+            mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._mission_request_list,
+            mavlink.MAVLINK_MSG_ID_MISSION_COUNT: self._mission_count,
+            mavlink.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._mission_clear_all,
+        }
+        self._commands = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_interval,
+            mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
+        }
+
+    # --- entry ----------------------------------------------------------------------------------
+    def handle(self, msg: mavlink.MAVLink_message, peer: object) -> Replies:
+        out = Replies()
+        handler = self._handlers.get(msg.get_msgId())
+        if handler is None:
+            self._ratelog(logging.DEBUG, f"ignored:{msg.get_msgId()}", "ignoring %s", msg.get_type())
+            return out
+        if not self._for_us(msg):
+            self._ratelog(
+                logging.INFO, f"target:{msg.get_msgId()}", "ignoring %s for system %s component %s",
+                msg.get_type(), getattr(msg, "target_system", getattr(msg, "target", None)),
+                getattr(msg, "target_component", None),
+            )
+            return out
+        handler(msg, peer, out)
+        return out
+
+    def _for_us(self, msg: mavlink.MAVLink_message) -> bool:
+        target = getattr(msg, "target_system", getattr(msg, "target", 0))
+        if target not in (0, self._vehicle.sysid):
+            return False
+        component = getattr(msg, "target_component", 0)
+        return component in (0, AUTOPILOT_COMPONENT_ID)
+
+    # --- simple messages ------------------------------------------------------------------------
+    def _heartbeat(self, msg, peer, out: Replies) -> None:
+        if msg.type == mavlink.MAV_TYPE_GCS:
+            self._vehicle.gcs_heartbeat()
+
+    def _param(self, msg, peer, out: Replies) -> None:
+        r = self._params.handle(msg)
+        out.to_sender.extend(r.to_sender)
+        out.broadcast.extend(r.broadcast)
+        out.texts.extend(r.texts)
+
+    def _manual_control(self, msg, peer, out: Replies) -> None:
+        self._vehicle.manual_input(msg.x, msg.y, msg.z, msg.r)
+
+    def _mission_request_list(self, msg, peer, out: Replies) -> None:
+        # No missions yet: an empty plan of the asked type (MAVSDK needs the answer to connect).
+        out.to_sender.append(
+            mavlink.MAVLink_mission_count_message(
+                target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent(),
+                count=0, mission_type=msg.mission_type,
+            )
+        )
+
+    def _mission_count(self, msg, peer, out: Replies) -> None:
+        out.to_sender.append(self._mission_ack(msg, mavlink.MAV_MISSION_UNSUPPORTED))
+        out.texts.append((SEV_WARNING, "Mission upload not supported yet"))
+
+    def _mission_clear_all(self, msg, peer, out: Replies) -> None:
+        out.to_sender.append(self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED))
+
+    @staticmethod
+    def _mission_ack(msg, result: int) -> mavlink.MAVLink_message:
+        return mavlink.MAVLink_mission_ack_message(
+            target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent(),
+            type=result, mission_type=msg.mission_type,
+        )
+
+    def _set_mode_msg(self, msg, peer, out: Replies) -> None:
+        if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            result, text = DENIED, "SET_MODE: base_mode must have CUSTOM_MODE_ENABLED"
+        else:
+            outcome = self._vehicle.set_mode(msg.custom_mode)
+            result, text = outcome.result, outcome.text
+        out.to_sender.append(self._ack(msg, mavlink.MAV_CMD_DO_SET_MODE, result))
+        if text:
+            out.texts.append((SEV_INFO if result == ACCEPTED else SEV_WARNING, text))
+
+    # --- GUIDED setpoints -----------------------------------------------------------------------
+    def _target_global(self, msg, peer, out: Replies) -> None:
+        if msg.coordinate_frame not in _GLOBAL_FRAMES:
+            out.texts.append((SEV_WARNING, f"Goal refused: frame {msg.coordinate_frame} unsupported"))
+            return
+        if msg.type_mask & _POS_IGNORE:
+            out.texts.append((SEV_WARNING, "Goal refused: only position setpoints are supported"))
+            return
+        lat, lon = msg.lat_int / 1e7, msg.lon_int / 1e7
+        depth = None if msg.type_mask & _Z_IGNORE else -float(msg.alt)
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            out.texts.append((SEV_WARNING, f"Goal refused: lat/lon {lat:.7f}, {lon:.7f} invalid"))
+            return
+        east, north = self._vehicle.to_local(lat, lon)
+        self._setpoint(east, north, depth, out)
+
+    def _target_local(self, msg, peer, out: Replies) -> None:
+        if msg.type_mask & _POS_IGNORE:
+            out.texts.append((SEV_WARNING, "Goal refused: only position setpoints are supported"))
+            return
+        depth = None if msg.type_mask & _Z_IGNORE else float(msg.z)
+        if msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED:
+            east, north = float(msg.y), float(msg.x)
+        elif msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
+            here = self._vehicle.estimate_en_m()
+            if here is None:
+                out.texts.append((SEV_WARNING, "Goal refused: no position estimate yet"))
+                return
+            east, north = here[0] + float(msg.y), here[1] + float(msg.x)
+            if depth is not None:
+                depth = None  # an offset in depth is not supported: keep NAV_DEPTH
+        else:
+            out.texts.append((SEV_WARNING, f"Goal refused: frame {msg.coordinate_frame} unsupported"))
+            return
+        self._setpoint(east, north, depth, out)
+
+    def _setpoint(self, east: float, north: float, depth: float | None, out: Replies) -> None:
+        if self._vehicle.mode is not Mode.GUIDED:
+            out.texts.append((SEV_WARNING, f"Goal ignored: not in GUIDED ({self._vehicle.mode.name})"))
+            return
+        if self._vehicle.goal_is_current(east, north, depth):
+            return  # a GCS streaming the same setpoint must not trigger a re-plan each time
+        problem = self._vehicle.set_goal(east, north, depth)
+        if problem is not None:
+            out.texts.append((SEV_WARNING, f"Goal refused: {problem}"))
+
+    # --- commands -------------------------------------------------------------------------------
+    def _command_long(self, msg, peer, out: Replies) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._command(msg, msg.command, params, None, peer, out)
+
+    def _command_int(self, msg, peer, out: Replies) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        self._command(msg, msg.command, params, msg.frame, peer, out)
+
+    def _command(self, msg, command: int, params: tuple, frame: int | None, peer, out: Replies) -> None:
+        handler = self._commands.get(command)
+        if handler is None:
+            self._ratelog(logging.INFO, f"cmd:{command}", "unsupported command %d", command)
+            out.to_sender.append(self._ack(msg, command, UNSUPPORTED))
+            return
+        result, text, extra = handler(params, frame, peer)
+        out.to_sender.append(self._ack(msg, command, result))
+        out.to_sender.extend(extra)
+        if text:
+            out.texts.append((SEV_INFO if result == ACCEPTED else SEV_WARNING, text))
+
+    def _ack(self, msg, command: int, result: int) -> mavlink.MAVLink_message:
+        return mavlink.MAVLink_command_ack_message(
+            command=command, result=result, progress=0, result_param2=0,
+            target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent(),
+        )
+
+    CommandResult = tuple[int, str | None, list]
+
+    def _cmd_arm(self, p, frame, peer) -> CommandResult:
+        if not _finite(p[0], p[1]) or p[0] not in (0.0, 1.0):
+            return DENIED, f"ARM_DISARM: param1 must be 0 or 1, got {p[0]}", []
+        if p[0] == 1.0:
+            outcome = self._vehicle.arm(force=p[1] == ARM_FORCE_MAGIC)
+        else:
+            outcome = self._vehicle.disarm()
+        return outcome.result, outcome.text, []
+
+    def _cmd_set_mode(self, p, frame, peer) -> CommandResult:
+        if not _finite(p[0], p[1]) or not _is_int(p[0]):
+            return DENIED, "DO_SET_MODE: param1/param2 must be finite", []
+        if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return DENIED, "DO_SET_MODE: param1 must have CUSTOM_MODE_ENABLED", []
+        outcome = self._vehicle.set_mode(p[1])
+        return outcome.result, outcome.text, []
+
+    def _requested(self, msg_id: float) -> CommandResult:
+        if not _is_int(msg_id) or not 0 <= msg_id < 2**24:
+            return DENIED, None, []
+        built = self._vehicle.build_message(int(msg_id))
+        if isinstance(built, str):
+            return DENIED, None, []
+        if built is None:
+            return TEMPORARILY_REJECTED, None, []
+        return ACCEPTED, None, [built]
+
+    def _cmd_request_message(self, p, frame, peer) -> CommandResult:
+        return self._requested(p[0])
+
+    def _cmd_request_capabilities(self, p, frame, peer) -> CommandResult:
+        if p[0] != 1.0:
+            return DENIED, None, []
+        return self._requested(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+
+    def _cmd_set_interval(self, p, frame, peer) -> CommandResult:
+        if not _is_int(p[0]) or not _finite(p[1]):
+            return DENIED, None, []
+        problem = self._vehicle.set_message_interval(peer, int(p[0]), float(p[1]))
+        if problem is not None:
+            log.info("SET_MESSAGE_INTERVAL refused: %s", problem)
+            return DENIED, None, []
+        return ACCEPTED, None, []
+
+    def _cmd_reposition(self, p, frame, peer) -> CommandResult:
+        if not _finite(p[1], p[4], p[5]):
+            return DENIED, "DO_REPOSITION: position must be finite", []
+        if frame is None:  # COMMAND_LONG: degrees as floats
+            lat, lon = p[4], p[5]
+        elif frame in _GLOBAL_FRAMES:
+            lat, lon = p[4] / 1e7, p[5] / 1e7
+        else:
+            return DENIED, f"DO_REPOSITION: frame {frame} unsupported", []
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            return DENIED, f"DO_REPOSITION: lat/lon {lat}, {lon} invalid", []
+        depth = -float(p[6]) if _finite(p[6]) else None  # NaN altitude = keep the mission depth
+        if self._vehicle.mode is not Mode.GUIDED:
+            if not int(p[1]) & _REPOSITION_CHANGE_MODE:
+                return TEMPORARILY_REJECTED, "DO_REPOSITION needs GUIDED mode", []
+            outcome = self._vehicle.set_mode(Mode.GUIDED)
+            if outcome.result != ACCEPTED:
+                return outcome.result, outcome.text, []
+        east, north = self._vehicle.to_local(lat, lon)
+        problem = self._vehicle.set_goal(east, north, depth)
+        if problem is not None:
+            return DENIED, f"Goal refused: {problem}", []
+        return ACCEPTED, None, []

@@ -1,0 +1,46 @@
+"""One remote MAVLink endpoint: its own parser (stream state) and our packer (sequence numbers).
+
+MAVLink parsing is stateful (partial packets, sequence and signing state per stream), so every
+peer on every link gets its own parser and two ground stations never share one. Each datagram is
+parsed as a complete unit: a truncated packet at its end is dropped, it cannot swallow the start
+of the next datagram (:func:`sim_vehicle.hil_codec.parse_datagram`, the codec's pure parser).
+"""
+
+from __future__ import annotations
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot.service.links import Address
+from sim_vehicle import hil_codec
+
+AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1: GCSs only create vehicles from it
+
+
+class MavlinkPeer:
+    """A ground station (or the simulator) at one address on one link."""
+
+    def __init__(self, *, link_name: str, address: Address, sysid: int, compid: int = AUTOPILOT_COMPONENT_ID) -> None:
+        self.link_name = link_name
+        self.address = address
+        self._parser = hil_codec.new_parser()
+        self._packer = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.last_heard_s = -1.0  # wall clock, monotonic; < 0 = never
+        self.rx_messages = 0
+        self.rx_errors = 0
+        self.tx_packets = 0
+
+    def parse(self, datagram: bytes) -> hil_codec.ParsedDatagram:
+        parsed = hil_codec.parse_datagram(self._parser, datagram)
+        self.rx_messages += len(parsed.messages)
+        self.rx_errors += len(parsed.errors)
+        return parsed
+
+    def pack(self, msg: mavlink.MAVLink_message) -> bytes:
+        """Pack with this peer's sequence number (``msg.pack`` does not advance it)."""
+        data = msg.pack(self._packer)
+        self._packer.seq = (self._packer.seq + 1) % 256
+        self.tx_packets += 1
+        return data
+
+    def __repr__(self) -> str:
+        return f"MavlinkPeer({self.link_name} {self.address[0]}:{self.address[1]})"

@@ -1,0 +1,430 @@
+"""What the vehicle does with each sensor frame: surface fixes, dives, goals, routes, commands.
+
+The navigator owns the :class:`~autopilot.core.AutopilotCore` (localizer + guidance) and wraps
+it with the behaviour of a surfacing AUV. It is sans-I/O: frames in, actuator commands out.
+
+Surface and dive:
+
+- At the surface (the frame carries a GPS fix) the filter is (re)initialised from the fix and
+  the compass. While the vehicle is at rest (zero command for a while, or since boot) the fixes
+  are averaged (:mod:`~autopilot.service.surface_fix`) and the filter is reset on every frame
+  around the average, with the IMU biases calibrated at rest. While it moves at the surface a fix
+  resets the filter only when it says more than the filter does (filter spread > 2 x the fix
+  accuracy), so a good averaged start is not thrown away on the way down.
+- Armed in GUIDED with a goal, it dives to the route's depth (NAV_DEPTH unless the goal gave
+  one) and follows the route planned from the ESTIMATE (never the truth) with the particle
+  filter only (no GPS below the surface).
+
+Behaviours, from (armed, mode): disarmed or SURFACE -> zero thrust and depth 0; armed MANUAL ->
+MANUAL_CONTROL sticks (thrust, yaw torque; depth held, z moves it); armed GUIDED with an active
+route -> follow it; otherwise (GUIDED goal reached or none, AUTO without missions) -> hold:
+zero thrust at the depth last commanded.
+
+Parameters (:mod:`~autopilot.service.tuning`): the core is rebuilt with the current PF_* and
+GUID_* values at each GPS reset, the planner reads PLN_* and NAV_DEPTH per goal.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot.core import AutopilotConfig, AutopilotCore
+from autopilot.guidance import GuidanceOutput
+from autopilot.localizer import NavEstimate
+from autopilot.planner import PlannedRoute, PlanningError, plan_route, plan_shortest_route
+from autopilot.service import tuning
+from autopilot.service.commander import Mode
+from autopilot.service.surface_fix import AveragedFix, SurfaceFixAverager, SurfaceFixParams, bias_posterior_mean
+from mission.bathymetry import BathymetryMap
+from mission.vehicle_interface import ActuatorCommand, SensorSample
+
+log = logging.getLogger(__name__)
+
+MAX_DEPTH_M = 100.0  # the LAUV's rating (and the HIL depth channel's full scale)
+MANUAL_INPUT_TIMEOUT_S = 1.0  # wall clock: sticks older than this count as released
+MANUAL_DEPTH_RATE_M_S = 0.5  # full z stick moves the held depth this fast
+ZERO_COMMAND = ActuatorCommand(thrust_n=0.0, yaw_torque_n_m=0.0, depth_cmd_m=0.0)
+
+Notice = tuple[int, str]  # (MAV_SEVERITY, text)
+
+
+class GoalRefused(ValueError):
+    """A goal that cannot be flown; the message says why (it becomes the STATUSTEXT)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ManualInput:
+    thrust_fraction: float  # 0..1 of max thrust (the LAUV has no reverse)
+    yaw_fraction: float  # -1..1, positive = nose to starboard (clockwise), as a joystick
+    depth_rate_fraction: float  # -1..1, positive = up (ArduSub z above 500)
+    wall_time_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class Goal:
+    east_m: float
+    north_m: float
+    depth_m: float
+    route: PlannedRoute
+
+
+class Navigator:
+    """Surface/dive behaviour and goal following around one AutopilotCore."""
+
+    def __init__(
+        self,
+        bathymetry: BathymetryMap,
+        params: Callable[[], Mapping[str, float]],
+        rng: np.random.Generator,
+        *,
+        surface: SurfaceFixParams = SurfaceFixParams(),
+    ) -> None:
+        self._map = bathymetry
+        self._params = params
+        self._rng = rng
+        self._core: AutopilotCore | None = None
+        self._averager = SurfaceFixAverager(surface)
+        self._surface_params = surface
+        self._notices: list[Notice] = []
+        self._estimate: NavEstimate | None = None
+        self._goal: Goal | None = None
+        self._goal_reached = False
+        self._following = False
+        self._depth_cmd_m = 0.0
+        self._command = ZERO_COMMAND
+        self._last_active_command_s = -math.inf  # sim time of the last non-zero command
+        self._last_time_s = math.nan
+        self._frame_dt_s = math.nan
+        self._last_sample: SensorSample | None = None
+        self._gps_time_s = -math.inf
+        self._sonar_time_s = -math.inf
+        self._depth_rate_m_s = 0.0
+        self._home_en_m: tuple[float, float] | None = None
+        self._home_frozen = False
+        self._was_localised: bool | None = None
+        self.imu_ok = True
+
+    # --- state for telemetry -------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        return self._core is not None
+
+    @property
+    def estimate(self) -> NavEstimate | None:
+        return self._estimate
+
+    @property
+    def guidance(self) -> GuidanceOutput | None:
+        return self._core.last_guidance if (self._core is not None and self._following) else None
+
+    @property
+    def goal(self) -> Goal | None:
+        return self._goal
+
+    @property
+    def following(self) -> bool:
+        return self._following
+
+    @property
+    def command(self) -> ActuatorCommand:
+        return self._command
+
+    @property
+    def depth_cmd_m(self) -> float:
+        return self._depth_cmd_m
+
+    @property
+    def last_sample(self) -> SensorSample | None:
+        return self._last_sample
+
+    @property
+    def depth_rate_m_s(self) -> float:
+        return self._depth_rate_m_s
+
+    @property
+    def home_en_m(self) -> tuple[float, float] | None:
+        return self._home_en_m
+
+    @property
+    def surface_fix_complete(self) -> bool:
+        return self._averager.complete
+
+    def gps_age_s(self, now_s: float) -> float:
+        return now_s - self._gps_time_s
+
+    def sonar_age_s(self, now_s: float) -> float:
+        return now_s - self._sonar_time_s
+
+    def active_waypoint_en_m(self) -> tuple[float, float] | None:
+        g = self.guidance
+        if g is None or self._goal is None:
+            return None
+        wps = self._goal.route.waypoints_en_m
+        i = min(max(g.active_index, 0), len(wps) - 1)
+        return float(wps[i][0]), float(wps[i][1])
+
+    def drain_notices(self) -> list[Notice]:
+        out, self._notices = self._notices, []
+        return out
+
+    def prearm_problem(self) -> str | None:
+        """Why arming would be unsafe now, or None."""
+        if self._last_sample is None:
+            return "no sensor data"
+        if not self.imu_ok:
+            return "IMU data invalid"
+        if self._core is None:
+            return "no position yet (waiting for a GPS fix)"
+        if self._last_sample.gps is not None and not self._averager.complete:
+            return f"surface fix settling ({self._averager.duration_s():.0f}/{self._surface_params.settle_s:.0f} s)"
+        if self._estimate is None or not self._estimate.localised:
+            return "not localised"
+        return None
+
+    def idle(self) -> bool:
+        """At rest at the surface with a complete fix and nothing commanded (see the service:
+        lockstep SITL stops advancing simulation time then)."""
+        return (
+            self._last_sample is not None
+            and self._last_sample.gps is not None
+            and self._averager.complete
+            and self._command.thrust_n == 0.0
+            and self._command.yaw_torque_n_m == 0.0
+            and self._depth_cmd_m == 0.0
+            and not self._following
+        )
+
+    # --- home ------------------------------------------------------------------------------
+    def freeze_home(self) -> None:
+        """Home = where the dive begins: the estimate when armed."""
+        if self._estimate is not None:
+            self._home_en_m = (self._estimate.east_m, self._estimate.north_m)
+            self._home_frozen = True
+
+    # --- goals -----------------------------------------------------------------------------
+    def set_goal(self, east_m: float, north_m: float, depth_m: float | None) -> Goal:
+        """Plan from the current estimate to the goal; keep the previous goal if this fails."""
+        values = self._params()
+        if depth_m is None:
+            depth_m = float(values["NAV_DEPTH"])
+        if not (math.isfinite(east_m) and math.isfinite(north_m)):
+            raise GoalRefused(f"goal ({east_m}, {north_m}) is not a finite position")
+        if not (math.isfinite(depth_m) and 0.0 <= depth_m <= MAX_DEPTH_M):
+            raise GoalRefused(f"goal depth {depth_m:g} m outside 0..{MAX_DEPTH_M:g} m")
+        if self._core is None or self._estimate is None:
+            raise GoalRefused("no position estimate yet")
+        planner = plan_route if int(values["PLN_AWARE"]) else plan_shortest_route
+        try:
+            route = planner(
+                self._map,
+                (self._estimate.east_m, self._estimate.north_m),
+                (east_m, north_m),
+                vehicle_depth_m=depth_m,
+                params=tuning.planner_params(values),
+            )
+        except (PlanningError, ValueError) as exc:
+            raise GoalRefused(str(exc)) from None
+        goal = Goal(east_m=east_m, north_m=north_m, depth_m=depth_m, route=route)
+        self._goal = goal
+        self._goal_reached = False
+        self._core.set_route(route.waypoints_en_m)
+        log.info(
+            "goal (%.1f, %.1f) at %.1f m: %s route %.1f m, %d waypoints",
+            east_m, north_m, depth_m, route.planner, route.length_m, len(route.waypoints_en_m),
+        )
+        self._notices.append(
+            (mavlink.MAV_SEVERITY_INFO, f"Goal accepted: {route.length_m:.0f} m {route.planner} route")
+        )
+        return goal
+
+    def clear_goal(self) -> None:
+        # AutopilotCore has no clear_route(); a cleared goal just stops being followed.
+        self._goal = None
+        self._goal_reached = False
+
+    # --- the per-frame step ----------------------------------------------------------------------
+    def restart(self) -> None:
+        """The simulator restarted (time went back): forget time-based state, keep the filter."""
+        self._last_time_s = math.nan
+        self._last_active_command_s = -math.inf  # a restarted simulator starts at rest
+        self._averager.clear()
+        self._gps_time_s = -math.inf
+        self._sonar_time_s = -math.inf
+
+    def on_frame(
+        self,
+        sample: SensorSample,
+        compass_theta_rad: float,
+        *,
+        mode: Mode,
+        armed: bool,
+        manual: ManualInput | None,
+        wall_time_s: float,
+    ) -> ActuatorCommand:
+        """Fuse one sensor frame and decide the next command."""
+        t = sample.time_s
+        dt = t - self._last_time_s if math.isfinite(self._last_time_s) else math.nan
+        prev = self._last_sample
+        self._last_time_s = t
+        self._frame_dt_s = dt
+        self._last_sample = sample
+        if sample.gps is not None:
+            self._gps_time_s = t
+        if math.isfinite(sample.sonar_range_m):
+            self._sonar_time_s = t
+        if prev is not None and math.isfinite(dt) and dt > 0 and math.isfinite(sample.depth_m) and math.isfinite(prev.depth_m):
+            rate = (sample.depth_m - prev.depth_m) / dt
+            self._depth_rate_m_s += min(1.0, dt / 1.0) * (rate - self._depth_rate_m_s)  # ~1 s smoothing
+        self.imu_ok = all(math.isfinite(v) for v in (sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s))
+        # AutopilotCore.step() split in two (filter step here, guidance in _decide) so that a
+        # surface fix can re-initialise the filter between the two.
+        if self._core is not None and math.isfinite(dt) and dt > 0 and self.imu_ok:
+            self._core.filter.step(sample, dt)
+        if sample.gps is not None:
+            self._on_fix(sample, compass_theta_rad)
+        else:
+            self._averager.clear()
+        if self._core is not None:
+            self._estimate = self._core.estimate()
+            self._watch_localisation()
+        self._command = self._decide(sample, mode=mode, armed=armed, manual=manual, wall_time_s=wall_time_s)
+        if self._command.thrust_n != 0.0 or self._command.yaw_torque_n_m != 0.0:
+            self._last_active_command_s = t
+        return self._command
+
+    def redecide(self, *, mode: Mode, armed: bool, manual: ManualInput | None, wall_time_s: float) -> ActuatorCommand:
+        """Decide again on the last frame (a command changed while simulation time stands still)."""
+        if self._last_sample is None:
+            return self._command
+        self._command = self._decide(self._last_sample, mode=mode, armed=armed, manual=manual, wall_time_s=wall_time_s)
+        if self._command.thrust_n != 0.0 or self._command.yaw_torque_n_m != 0.0:
+            self._last_active_command_s = self._last_sample.time_s
+        return self._command
+
+    def _watch_localisation(self) -> None:
+        est = self._estimate
+        assert est is not None
+        if self._was_localised is not None and est.localised != self._was_localised:
+            if est.localised:
+                self._notices.append((mavlink.MAV_SEVERITY_INFO, f"Localised (spread {est.spread_m:.1f} m)"))
+            else:
+                self._notices.append((mavlink.MAV_SEVERITY_WARNING, f"NOT localised (spread {est.spread_m:.1f} m)"))
+        self._was_localised = est.localised
+
+    def _on_fix(self, sample: SensorSample, compass_theta_rad: float) -> None:
+        fix = sample.gps
+        assert fix is not None
+        if not (math.isfinite(fix.lat_deg) and math.isfinite(fix.lon_deg)):
+            return
+        east, north = (float(v) for v in self._map.to_local(fix.lat_deg, fix.lon_deg))
+        accuracy = fix.horiz_accuracy_m if math.isfinite(fix.horiz_accuracy_m) and fix.horiz_accuracy_m > 0 else 2.5
+        at_rest = sample.time_s - self._last_active_command_s >= self._surface_params.rest_after_thrust_s
+        theta = compass_theta_rad
+        if not math.isfinite(theta):
+            theta = self._estimate.theta_rad if self._estimate is not None else 0.0
+        if at_rest:
+            avg = self._averager.add(
+                time_s=sample.time_s,
+                east_m=east,
+                north_m=north,
+                accuracy_m=accuracy,
+                compass_theta_rad=compass_theta_rad,
+                accel_u_m_s2=sample.accel_u_m_s2,
+                accel_v_m_s2=sample.accel_v_m_s2,
+                gyro_r_rad_s=sample.gyro_r_rad_s,
+            )
+            self._reset_from_average(avg, theta)
+            if not self._home_frozen:
+                self._home_en_m = (avg.east_m, avg.north_m)
+            return
+        self._averager.clear()
+        if self._core is None or (self._estimate is not None and self._estimate.spread_m > 2.0 * accuracy):
+            self._reset(east, north, theta, sigma_m=accuracy)
+            if self._home_en_m is None:
+                self._home_en_m = (east, north)
+
+    def _reset_from_average(self, avg: AveragedFix, compass_theta_rad: float) -> None:
+        theta = avg.theta_rad if math.isfinite(avg.theta_rad) else compass_theta_rad
+        config = tuning.autopilot_config(self._params())
+        fp = config.filter
+        accel_bias = (
+            bias_posterior_mean(avg.accel_u_mean_m_s2, avg.accel_var_m2_s4, avg.n, fp.init_sigma_accel_bias_m_s2),
+            bias_posterior_mean(avg.accel_v_mean_m_s2, avg.accel_var_m2_s4, avg.n, fp.init_sigma_accel_bias_m_s2),
+        )
+        gyro_bias = bias_posterior_mean(avg.gyro_mean_rad_s, avg.gyro_var_rad2_s2, avg.n, fp.init_sigma_gyro_bias_rad_s)
+        self._reset(avg.east_m, avg.north_m, theta, sigma_m=avg.sigma_m, accel_bias=accel_bias, gyro_bias=gyro_bias,
+                    config=config)
+
+    def _reset(
+        self,
+        east_m: float,
+        north_m: float,
+        theta_rad: float,
+        *,
+        sigma_m: float,
+        accel_bias: tuple[float, float] = (0.0, 0.0),
+        gyro_bias: float = 0.0,
+        config: AutopilotConfig | None = None,
+    ) -> None:
+        config = config if config is not None else tuning.autopilot_config(self._params())
+        if self._core is None or self._core.config != config:
+            first = self._core is None
+            self._core = AutopilotCore(config, self._map, self._rng)
+            self._core.initialise(east_m=east_m, north_m=north_m, theta_rad=theta_rad)
+            if not first:
+                log.info("navigation core rebuilt with new parameters")
+            if self._goal is not None:
+                self._core.set_route(self._goal.route.waypoints_en_m)
+        self._core.filter.reset(
+            east_m,
+            north_m,
+            theta_rad,
+            sigma_east_m=sigma_m,
+            sigma_north_m=sigma_m,
+            accel_bias_m_s2=accel_bias,
+            gyro_bias_rad_s=gyro_bias,
+        )
+
+    def _decide(
+        self, sample: SensorSample, *, mode: Mode, armed: bool, manual: ManualInput | None, wall_time_s: float
+    ) -> ActuatorCommand:
+        self._following = False
+        if not armed or mode is Mode.SURFACE or self._core is None:
+            self._depth_cmd_m = 0.0
+            return ZERO_COMMAND
+        if mode is Mode.MANUAL:
+            return self._manual(sample, manual, wall_time_s)
+        if mode is Mode.GUIDED and self._goal is not None and not self._goal_reached:
+            self._following = True
+            self._depth_cmd_m = self._goal.depth_m
+            # The core already stepped the filter; command() runs guidance on the new estimate.
+            cmd = self._core.command(sample.gyro_r_rad_s if self.imu_ok else 0.0)
+            if self._core.route_finished:
+                self._goal_reached = True
+                self._following = False
+                est = self._estimate
+                off = math.hypot(est.east_m - self._goal.east_m, est.north_m - self._goal.north_m) if est else math.nan
+                self._notices.append((mavlink.MAV_SEVERITY_INFO, f"Goal reached ({off:.1f} m by the estimate)"))
+                return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
+            return replace(cmd, depth_cmd_m=self._depth_cmd_m)
+        return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
+
+    def _manual(self, sample: SensorSample, manual: ManualInput | None, wall_time_s: float) -> ActuatorCommand:
+        if manual is None or wall_time_s - manual.wall_time_s > MANUAL_INPUT_TIMEOUT_S:
+            return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
+        cfg = tuning.guidance_params(self._params())
+        dt = self._frame_dt_s if math.isfinite(self._frame_dt_s) else 0.0
+        step_m = manual.depth_rate_fraction * MANUAL_DEPTH_RATE_M_S * dt  # stick up = shallower
+        self._depth_cmd_m = min(max(self._depth_cmd_m - step_m, 0.0), MAX_DEPTH_M)
+        return ActuatorCommand(
+            thrust_n=min(max(manual.thrust_fraction, 0.0), 1.0) * cfg.max_thrust_n,
+            # Joystick right = clockwise = minus the paper's counter-clockwise torque.
+            yaw_torque_n_m=-min(max(manual.yaw_fraction, -1.0), 1.0) * cfg.max_yaw_torque_n_m,
+            depth_cmd_m=self._depth_cmd_m,
+        )

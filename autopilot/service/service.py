@@ -1,0 +1,588 @@
+"""The asyncio wiring of ``lauv-autopilot``: links, the lockstep loop, telemetry and failsafes.
+
+One event loop runs everything:
+
+- the simulator link: every sensor frame is handled in its datagram callback (decode, filter,
+  guidance, next actuator frame sent at once), so under lockstep the simulation runs as fast as
+  the two processes allow, and every frame boundary is a point where ground-station datagrams
+  get handled too (nothing blocks the loop for longer than one frame; planning is synchronous,
+  milliseconds on the built-in maps, and so happens at a frame boundary, which keeps lockstep
+  runs deterministic);
+- a 10 ms wall-clock tick: retransmission of an unanswered frame (``retransmit_s``), keep-alive
+  resends while holding or while the simulator is lost (``keepalive_s``), watchdogs, telemetry
+  streams, peer expiry and tlog flushes.
+
+Idle hold (lockstep only): when the vehicle floats at rest at the surface with a complete
+surface fix and nothing is commanded (:meth:`Navigator.idle`), the autopilot stops advancing
+simulation time: it keeps resending the last frame (same counter, which the simulator answers
+without stepping, so the link stays watched) and resumes on the first command that changes
+what the vehicle does. A ground-station-driven run (arm, GUIDED, goal) is thereby deterministic
+in simulation time: those commands all land on the same frame whatever the wall-clock timing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot.service import telemetry, tuning
+from autopilot.service.commander import Commander, Mode, Outcome
+from autopilot.service.config import ServiceConfig
+from autopilot.service.failsafe import GcsLossAction, LinkEvent, LinkState, Watchdog, gcs_loss_action
+from autopilot.service.gcs_protocol import GcsProtocol, Replies
+from autopilot.service.links import Address, DatagramEndpoint, LinkUrl, bind_host_for, open_endpoint
+from autopilot.service.mavlink_peer import MavlinkPeer
+from autopilot.service.navigator import GoalRefused, ManualInput, Navigator
+from autopilot.service.params import ParamProtocol, ParamStore, ParamTable
+from autopilot.service.ratelimit import RateLimitedLog, TokenBucket
+from autopilot.service.sim_link import FrameKind, Received, SimSession
+from autopilot.service.streams import StreamScheduler
+from autopilot.service.tlog import TlogWriter
+from autopilot.service.vehicle_state import SensorHealth, VehicleState
+from mission.bathymetry import BathymetryMap
+from mission.vehicle_interface import ActuatorCommand
+
+log = logging.getLogger(__name__)
+
+TICK_S = 0.01
+TLOG_FLUSH_S = 1.0
+GPS_FRESH_S = 1.0  # simulation time
+SONAR_FRESH_S = 5.0  # simulation time
+INT16_UNUSED = 32767  # MANUAL_CONTROL: axis not used
+
+
+class GcsPeer:
+    """A ground station on one link: parser/packer plus its own stream intervals."""
+
+    def __init__(self, link: GcsLink, address: Address, sysid: int, now_s: float, *, fixed: bool) -> None:
+        self.link = link
+        self.address = address
+        self.mav = MavlinkPeer(link_name=str(link.url), address=address, sysid=sysid)
+        self.streams = StreamScheduler(now_s)
+        self.fixed = fixed  # udpout: the configured peer, never expires
+
+    def __repr__(self) -> str:
+        return f"GcsPeer({self.link.url} <-> {self.address[0]}:{self.address[1]})"
+
+
+class GcsLink:
+    def __init__(self, url: LinkUrl, endpoint: DatagramEndpoint) -> None:
+        self.url = url
+        self.endpoint = endpoint
+        self.peers: dict[Address, GcsPeer] = {}
+
+
+class AutopilotService:
+    """The autopilot process: construct, ``await run(stop)``."""
+
+    def __init__(
+        self,
+        config: ServiceConfig,
+        bathymetry: BathymetryMap,
+        *,
+        monotonic_s: Callable[[], float] = time.monotonic,
+        unix_s: Callable[[], float] = time.time,
+        on_ready: Callable[[str], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.map = bathymetry
+        self._now = monotonic_s
+        self._unix = unix_s
+        self._on_ready = on_ready or (lambda line: print(line, flush=True))
+        self.sysid = config.sysid
+        self._ratelog = RateLimitedLog(log)
+        # Parameters: stored values, then command-line overrides; validated by the components.
+        self._store = ParamStore(config.state_dir / "params.json")
+        self.params = ParamTable(
+            tuning.param_specs(bathymetry),
+            validate=tuning.validate,
+            stored=self._store.load(),
+            overrides=config.param_overrides(),
+        )
+        self.params.add_listener(self._on_param)
+        self._param_protocol = ParamProtocol(self.params, self._store)
+        seed_seq = np.random.SeedSequence(config.seed)
+        log.info("random seed %s", config.seed if config.seed is not None else f"entropy {seed_seq.entropy}")
+        self.navigator = Navigator(bathymetry, self.params.values, np.random.default_rng(seed_seq))
+        self.commander = Commander()
+        self.session = SimSession(sysid=self.sysid, lockstep=config.lockstep)
+        self.protocol = GcsProtocol(self, self._param_protocol)
+        self.state = VehicleState(sysid=self.sysid)
+        now = self._now()
+        self._sim_watchdog = Watchdog(self.params["FS_SIM_TIMEOUT"], start_s=now, lost_when_never_heard=True)
+        self._gcs_watchdog = Watchdog(self.params["FS_GCS_TIMEOUT"], start_s=now, lost_when_never_heard=False)
+        self._text_bucket = TokenBucket(rate_per_s=5.0, burst=20.0, clock_s=monotonic_s)
+        self._text_id = 0
+        self._manual: ManualInput | None = None
+        self._holding = False
+        self._compass_ok = False
+        self._last_sim_send_s = -math.inf
+        self._last_frame_wall_s = -math.inf
+        self._last_flush_s = now
+        self._ready = False
+        self._sim_endpoint: DatagramEndpoint | None = None
+        self._sim_addr: Address = (config.sim.ip, config.sim.port)
+        self._links: list[GcsLink] = []
+        tlog_path = config.tlog_path or config.state_dir / time.strftime("lauv-autopilot-%Y%m%d-%H%M%S.tlog")
+        self.tlog = TlogWriter(tlog_path, clock_s=unix_s)
+        self.finished = asyncio.Event()
+
+    # --- lifecycle --------------------------------------------------------------------------
+    async def start(self) -> None:
+        sim = self.config.sim
+        self._sim_endpoint = await open_endpoint("sim", bind_host_for(sim), 0, self._on_sim_datagram)
+        now = self._now()
+        for url in self.config.gcs:
+            link_box: list[GcsLink] = []
+            endpoint = await open_endpoint(
+                str(url),
+                bind_host_for(url),
+                url.port if url.scheme == "udpin" else 0,
+                lambda data, addr, box=link_box: self._on_gcs_datagram(box[0], data, addr),
+            )
+            bound = url.with_port(endpoint.local_port) if url.scheme == "udpin" else url
+            link = GcsLink(bound, endpoint)
+            link_box.append(link)
+            if url.scheme == "udpout":
+                addr = (url.ip, url.port)
+                link.peers[addr] = GcsPeer(link, addr, self.sysid, now, fixed=True)
+            self._links.append(link)
+        log.info(
+            "map %s, sysid %d, %s, tlog %s, sim %s, gcs %s",
+            self.map.name, self.sysid, "lockstep" if self.config.lockstep else "realtime", self.tlog.path,
+            sim, ", ".join(str(link.url) for link in self._links),
+        )
+        # Frame 1 (zero command, depth 0) starts the simulation; its reply is the first frame.
+        self._send_command(self.navigator.command, time_usec=0)
+
+    @property
+    def gcs_urls(self) -> list[LinkUrl]:
+        return [link.url for link in self._links]
+
+    def ready_line(self) -> str:
+        gcs = ",".join(str(u) for u in self.gcs_urls)
+        return f"LAUV-AUTOPILOT READY gcs={gcs} sim={self.config.sim} sysid={self.sysid}"
+
+    async def run(self, stop: asyncio.Event) -> None:
+        await self.start()
+        try:
+            while not stop.is_set():
+                self._tick()
+                try:
+                    await asyncio.wait_for(stop.wait(), TICK_S)
+                except asyncio.TimeoutError:
+                    pass
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for link in self._links:
+            link.endpoint.close()
+        if self._sim_endpoint is not None:
+            self._sim_endpoint.close()
+        self.tlog.close()
+        self.finished.set()
+
+    # --- simulator link -----------------------------------------------------------------------
+    def _send_sim(self, data: bytes) -> None:
+        assert self._sim_endpoint is not None
+        self._sim_endpoint.send(data, self._sim_addr)
+        self.tlog.write(data)
+        self._last_sim_send_s = self._now()
+
+    def _send_command(self, cmd: ActuatorCommand, *, time_usec: int) -> None:
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.commander.armed else 0)
+        self._send_sim(self.session.command(cmd, time_usec=time_usec, base_mode=base))
+
+    def _on_sim_datagram(self, data: bytes, addr: Address) -> None:
+        if addr[1] != self._sim_addr[1] or addr[0] != self._sim_addr[0]:
+            self._ratelog(logging.WARNING, "sim-stranger", "ignoring datagram on the simulator link from %s", addr)
+            return
+        rx = self.session.receive(data)
+        for msg in rx.messages:
+            self.tlog.write_message(msg)
+        if rx.errors:
+            self.state.comm_errors += len(rx.errors)
+            self._ratelog(logging.WARNING, "sim-malformed", "malformed simulator datagram: %s", "; ".join(rx.errors))
+        if rx.kind is FrameKind.MALFORMED:
+            return
+        now = self._now()
+        self._last_frame_wall_s = now
+        if self._sim_watchdog.heard(now) is LinkEvent.RESTORED:
+            self._sim_restored()
+        if rx.kind is FrameKind.DUPLICATE:
+            return
+        if rx.kind is FrameKind.RESTART:
+            log.warning("simulator restarted (time went back to %.3f s)", rx.time_usec / 1e6)
+            self._text(mavlink.MAV_SEVERITY_WARNING, "Simulator restarted: surface fix again")
+            self.navigator.restart()
+        self._on_frame(rx, now)
+
+    def _on_frame(self, rx: Received, now: float) -> None:
+        assert rx.sample is not None
+        st = self.state
+        st.sim_time_us = rx.time_usec
+        st.sim_frames = self.session.frames
+        st.sim_retransmissions = self.session.retransmissions
+        if rx.distance is not None:
+            st.sonar_min_cm = int(rx.distance.min_distance)
+            st.sonar_max_cm = int(rx.distance.max_distance)
+            st.sonar_covariance = int(rx.distance.covariance)
+        if rx.sensor is not None:
+            st.pressure_hpa = float(rx.sensor.abs_pressure)
+            st.temperature_c = float(rx.sensor.temperature)
+        self._compass_ok = math.isfinite(rx.compass_theta_rad)
+        cmd = self.navigator.on_frame(
+            rx.sample,
+            rx.compass_theta_rad,
+            mode=self.commander.mode,
+            armed=self.commander.armed,
+            manual=self._manual,
+            wall_time_s=now,
+        )
+        self._after_decision()
+        if not self._ready:
+            self._ready = True
+            self._on_ready(self.ready_line())
+        if self.config.lockstep and self.navigator.idle():
+            if not self._holding:
+                log.info("idle at the surface: holding simulation time at %.1f s", rx.time_usec / 1e6)
+            self._holding = True
+            return
+        self._holding = False
+        self._send_command(cmd, time_usec=rx.time_usec)
+
+    def _after_decision(self) -> None:
+        for severity, text in self.navigator.drain_notices():
+            self._text(severity, text)
+        self._refresh_state()
+
+    def _wake(self) -> None:
+        """Something a GCS did may change the command: re-decide on the held frame."""
+        if not self._holding:
+            return
+        cmd = self.navigator.redecide(
+            mode=self.commander.mode, armed=self.commander.armed, manual=self._manual, wall_time_s=self._now()
+        )
+        self._after_decision()
+        if not self.navigator.idle():
+            self._holding = False
+            log.info("resuming simulation at %.1f s", self.state.sim_time_us / 1e6)
+            self._send_command(cmd, time_usec=self.state.sim_time_us)
+
+    def _sim_lost(self) -> None:
+        silent = self._sim_watchdog.silent_for_s(self._now())
+        log.error("simulator silent for %.1f s: failsafe SURFACE", silent)
+        self.state.sim_lost = True
+        self.commander.force_mode(Mode.SURFACE)
+        self.navigator.clear_goal()
+        self._text(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: simulator lost ({silent:.1f} s), SURFACE")
+        cmd = self.navigator.redecide(mode=self.commander.mode, armed=self.commander.armed, manual=None,
+                                      wall_time_s=self._now())
+        self._after_decision()
+        # A new frame with zero thrust, resent until a simulator answers it.
+        self._holding = False
+        self._send_command(cmd, time_usec=self.state.sim_time_us)
+
+    def _sim_restored(self) -> None:
+        log.warning("simulator link restored")
+        self.state.sim_lost = False
+        self._text(mavlink.MAV_SEVERITY_NOTICE, "Simulator link restored (staying in SURFACE)")
+
+    # --- the tick -----------------------------------------------------------------------------
+    def _tick(self) -> None:
+        now = self._now()
+        if self._sim_watchdog.poll(now) is LinkEvent.LOST:
+            self._sim_lost()
+        self._resend_if_due(now)
+        if self._gcs_watchdog.poll(now) is LinkEvent.LOST:
+            self._gcs_lost()
+        self._refresh_state()
+        self._streams(now)
+        self._expire_peers(now)
+        if now - self._last_flush_s >= TLOG_FLUSH_S:
+            self.tlog.flush()
+            self._last_flush_s = now
+
+    def _resend_if_due(self, now: float) -> None:
+        since = now - self._last_sim_send_s
+        lost = self._sim_watchdog.state is LinkState.LOST
+        if self.config.lockstep and self.session.awaiting_reply and not lost and not self._holding:
+            due = since >= self.config.retransmit_s
+        else:
+            # Holding, lost, or free-running: a slow keep-alive (also wakes a restarted simulator).
+            due = since >= self.config.keepalive_s and (now - self._last_frame_wall_s) >= self.config.keepalive_s
+        if due:
+            data = self.session.retransmission()
+            if data is not None:
+                self._send_sim(data)
+
+    def _gcs_lost(self) -> None:
+        action = gcs_loss_action(int(self.params["FS_GCS_ENABLE"]), armed=self.commander.armed)
+        self.state.gcs_lost = True
+        timeout = self.params["FS_GCS_TIMEOUT"]
+        if action is GcsLossAction.SURFACE:
+            log.error("no ground-station heartbeat for %.1f s: failsafe SURFACE", timeout)
+            self.commander.force_mode(Mode.SURFACE)
+            self.navigator.clear_goal()
+            self._text(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: GCS lost ({timeout:g} s), SURFACE")
+            self._wake()
+        else:
+            log.warning("no ground-station heartbeat for %.1f s: continuing (FS_GCS_ENABLE=0)", timeout)
+            self._text(mavlink.MAV_SEVERITY_WARNING, f"GCS lost ({timeout:g} s): continuing")
+
+    def _refresh_state(self) -> None:
+        st = self.state
+        nav = self.navigator
+        now = self._now()
+        timeout = self.params["FS_SIM_TIMEOUT"]
+        fresh = (now - self._last_frame_wall_s) <= timeout and not st.sim_lost
+        sample = nav.last_sample
+        sim_now_s = st.sim_time_us / 1e6
+        est = nav.estimate
+        st.armed = self.commander.armed
+        st.mode = self.commander.mode
+        st.initialised = nav.initialised
+        st.estimate = est
+        st.depth_m = sample.depth_m if sample is not None else math.nan
+        st.depth_rate_m_s = nav.depth_rate_m_s
+        st.depth_cmd_m = nav.depth_cmd_m
+        st.yaw_rate_rad_s = sample.gyro_r_rad_s if sample is not None and nav.imu_ok else 0.0
+        st.command = nav.command
+        st.guidance = nav.guidance
+        st.following = nav.following
+        st.active_waypoint_en_m = nav.active_waypoint_en_m()
+        st.goal_en_m = (nav.goal.east_m, nav.goal.north_m) if nav.goal is not None else None
+        st.home_en_m = nav.home_en_m
+        st.sonar_range_m = sample.sonar_range_m if sample is not None else math.nan
+        st.comm_errors = self.state.comm_errors
+        prearm = self.prearm_problem()
+        st.health = SensorHealth(
+            imu=fresh and nav.imu_ok,
+            compass=fresh and self._compass_ok,
+            pressure=fresh and sample is not None and math.isfinite(sample.depth_m),
+            gps=fresh and nav.gps_age_s(sim_now_s) <= GPS_FRESH_S,
+            sonar=fresh and nav.sonar_age_s(sim_now_s) <= SONAR_FRESH_S,
+            localised=fresh and est is not None and est.localised,
+            prearm_ok=prearm is None,
+            motors=fresh,
+        )
+
+    # --- ground stations ----------------------------------------------------------------------
+    def _on_gcs_datagram(self, link: GcsLink, data: bytes, addr: Address) -> None:
+        now = self._now()
+        peer = link.peers.get(addr)
+        if peer is None:
+            if len(link.peers) >= self.config.max_gcs_peers_per_link:
+                self._ratelog(logging.WARNING, f"peers:{link.url}", "%s: too many peers, ignoring %s", link.url, addr)
+                return
+            peer = GcsPeer(link, addr, self.sysid, now, fixed=False)
+            link.peers[addr] = peer
+            log.info("ground station %s:%s on %s", addr[0], addr[1], link.url)
+        peer.mav.last_heard_s = now
+        parsed = peer.mav.parse(data)
+        if parsed.errors:
+            self.state.comm_errors += len(parsed.errors)
+            self._ratelog(logging.INFO, f"gcs-malformed:{addr}", "malformed datagram from %s: %s", addr, parsed.errors[0])
+        for msg in parsed.messages:
+            self.tlog.write_message(msg)
+            if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == 1:
+                continue  # our own traffic looped back
+            try:
+                replies = self.protocol.handle(msg, peer)
+            except Exception:  # a bug in one handler must not stop the vehicle
+                log.exception("error handling %s from %s", msg.get_type(), addr)
+                continue
+            self._route(replies, peer)
+        self._wake()
+
+    def _route(self, replies: Replies, peer: GcsPeer) -> None:
+        for msg in replies.to_sender:
+            self._send_gcs(peer, msg)
+        for msg in replies.broadcast:
+            self._broadcast(msg)
+        for severity, text in replies.texts:
+            self._text(severity, text)
+
+    def _send_gcs(self, peer: GcsPeer, msg: mavlink.MAVLink_message) -> None:
+        try:
+            data = peer.mav.pack(msg)
+        except Exception:  # a field out of range is a bug here, not a reason to stop
+            self._ratelog(logging.ERROR, f"pack:{msg.get_type()}", "cannot pack %s", msg.get_type())
+            log.debug("pack failure", exc_info=True)
+            return
+        peer.link.endpoint.send(data, peer.address)
+        self.tlog.write(data)
+
+    def _peers(self):
+        for link in self._links:
+            yield from list(link.peers.values())
+
+    def _broadcast(self, msg: mavlink.MAVLink_message) -> None:
+        for peer in self._peers():
+            self._send_gcs(peer, msg)
+
+    def _text(self, severity: int, text: str) -> None:
+        if not self._text_bucket.take():
+            self._ratelog(logging.WARNING, "statustext-flood", "STATUSTEXT rate limit: dropped %r", text)
+            return
+        log.log(logging.WARNING if severity <= mavlink.MAV_SEVERITY_WARNING else logging.INFO, "STATUSTEXT %s", text)
+        self._text_id = (self._text_id % 65535) + 1
+        for msg in telemetry.statustexts(severity, text, self._text_id):
+            self._broadcast(msg)
+
+    def _streams(self, now: float) -> None:
+        wall = self._unix()
+        cache: dict[int, mavlink.MAVLink_message | None] = {}
+        for peer in self._peers():
+            for msg_id in peer.streams.due(now):
+                if msg_id not in cache:
+                    cache[msg_id] = self._build(msg_id, wall)
+                msg = cache[msg_id]
+                if msg is not None:
+                    self._send_gcs(peer, msg)
+
+    def _build(self, msg_id: int, wall_s: float) -> mavlink.MAVLink_message | None:
+        if msg_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
+            return telemetry.system_time(self.state, self.map, wall_time_s=wall_s)
+        builder = telemetry.BUILDERS.get(msg_id)
+        return builder(self.state, self.map) if builder is not None else None
+
+    def _expire_peers(self, now: float) -> None:
+        for link in self._links:
+            for addr, peer in list(link.peers.items()):
+                if not peer.fixed and now - peer.mav.last_heard_s > self.config.gcs_peer_expiry_s:
+                    log.info("ground station %s:%s silent, dropped", addr[0], addr[1])
+                    del link.peers[addr]
+
+    # --- parameters ---------------------------------------------------------------------------
+    def _on_param(self, name: str, value: float) -> None:
+        if name == "FS_SIM_TIMEOUT":
+            self._sim_watchdog.timeout_s = value
+        elif name == "FS_GCS_TIMEOUT":
+            self._gcs_watchdog.timeout_s = value
+
+    # --- VehicleControl (what GcsProtocol may ask) ---------------------------------------------
+    @property
+    def mode(self) -> Mode:
+        return self.commander.mode
+
+    def prearm_problem(self) -> str | None:
+        if self.state.sim_lost:
+            return "simulator link lost"
+        return self.navigator.prearm_problem()
+
+    def arm(self, *, force: bool) -> Outcome:
+        outcome = self.commander.arm(prearm_problem=self.prearm_problem(), force=force)
+        if outcome.changed:
+            self.navigator.freeze_home()
+        return outcome
+
+    def disarm(self) -> Outcome:
+        return self.commander.disarm()
+
+    def set_mode(self, number: float) -> Outcome:
+        before = self.commander.mode
+        outcome = self.commander.set_mode(number, lockout="simulator link lost" if self.state.sim_lost else None)
+        if outcome.changed:
+            if before is Mode.GUIDED:
+                self.navigator.clear_goal()
+            if self.commander.mode is Mode.AUTO:
+                outcome = replace(outcome, text="Mode AUTO: no mission loaded, holding")
+        return outcome
+
+    def set_goal(self, east_m: float, north_m: float, depth_m: float | None) -> str | None:
+        try:
+            self.navigator.set_goal(east_m, north_m, depth_m)
+        except GoalRefused as exc:
+            log.info("goal (%.1f, %.1f) refused: %s", east_m, north_m, exc)
+            return str(exc)
+        self._after_decision()
+        return None
+
+    def goal_is_current(self, east_m: float, north_m: float, depth_m: float | None) -> bool:
+        goal = self.navigator.goal
+        if goal is None:
+            return False
+        depth = depth_m if depth_m is not None else self.params["NAV_DEPTH"]
+        return math.hypot(goal.east_m - east_m, goal.north_m - north_m) < 0.01 and abs(goal.depth_m - depth) < 0.01
+
+    def to_local(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        east, north = self.map.to_local(lat_deg, lon_deg)
+        return float(east), float(north)
+
+    def estimate_en_m(self) -> tuple[float, float] | None:
+        est = self.navigator.estimate
+        return (est.east_m, est.north_m) if est is not None else None
+
+    def manual_input(self, x: int, y: int, z: int, r: int) -> None:
+        def axis(v: int, scale: float, offset: float = 0.0) -> float:
+            return 0.0 if v == INT16_UNUSED else (v - offset) / scale
+
+        self._manual = ManualInput(
+            thrust_fraction=max(0.0, min(1.0, axis(x, 1000.0))),
+            yaw_fraction=max(-1.0, min(1.0, axis(r, 1000.0))),
+            depth_rate_fraction=max(-1.0, min(1.0, axis(z, 500.0, 500.0))),
+            wall_time_s=self._now(),
+        )
+
+    def gcs_heartbeat(self) -> None:
+        if self._gcs_watchdog.heard(self._now()) is LinkEvent.RESTORED:
+            self.state.gcs_lost = False
+            self._text(mavlink.MAV_SEVERITY_NOTICE, "GCS link regained")
+
+    def build_message(self, msg_id: int) -> mavlink.MAVLink_message | None | str:
+        if msg_id != mavlink.MAVLINK_MSG_ID_SYSTEM_TIME and msg_id not in telemetry.BUILDERS:
+            return f"message {msg_id} is not provided"
+        self._refresh_state()
+        return self._build(msg_id, self._unix())
+
+    def set_message_interval(self, peer: object, msg_id: int, interval_us: float) -> str | None:
+        assert isinstance(peer, GcsPeer)
+        return peer.streams.set_interval_us(msg_id, interval_us, self._now())
+
+
+def main(config: ServiceConfig) -> int:
+    """Run the autopilot until SIGINT/SIGTERM; returns the exit status."""
+    import signal
+
+    from mission.bathymetry import MapError
+    from mission.maps import load_map
+
+    try:
+        bathymetry = load_map(config.map_spec)
+    except (MapError, OSError) as exc:
+        log.error("cannot load map %s: %s", config.map_spec, exc)
+        return 2
+    try:
+        config.state_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        log.error("cannot create state directory %s: %s", config.state_dir, exc)
+        return 2
+
+    async def run() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        service = AutopilotService(config, bathymetry)
+        await service.run(stop)
+
+    try:
+        asyncio.run(run())
+    except OSError as exc:  # e.g. a port in use
+        log.error("%s", exc)
+        return 1
+    except ValueError as exc:  # a stored/command-line parameter the components refuse
+        log.error("%s", exc)
+        return 2
+    return 0
+
+

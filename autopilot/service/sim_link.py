@@ -1,0 +1,134 @@
+"""The autopilot's side of the lockstep HIL link to ``lauv-sim`` (sans-I/O).
+
+Contract (``docs/sitl-protocol.md``, codec :mod:`sim_vehicle.hil_codec`): the autopilot sends
+HIL_ACTUATOR_CONTROLS with a frame counter (controls[15], from 1, +1 per new command); the
+simulator answers each new counter with one datagram [HIL_STATE_QUATERNION] DISTANCE_SENSOR
+[HIL_GPS] HIL_SENSOR, re-sends the same datagram for a repeated counter and resets for a lower
+one. Under lockstep nothing moves between two frames, so the autopilot's clock is the frames'
+``time_usec``.
+
+Classifying what arrives by its absolute time (never by counting frames):
+
+- NEW: time_usec later than the last frame consumed: step with it;
+- DUPLICATE: the time of a frame already consumed (a reply to a retransmission, or a late
+  copy): ignore it, except that it proves the link is alive;
+- RESTART: earlier than the last frame and not one of the recent ones: the simulator process
+  was restarted (it starts again near t = 0 and steps on whatever counter it sees first);
+- MALFORMED: not a sensor frame.
+
+HIL_STATE_QUATERNION (ground truth) is decoded by the codec but dropped here: it is logged to
+the tlog as received and never reaches the estimator or guidance.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import deque
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from mission.vehicle_interface import ActuatorCommand, SensorSample
+from sim_vehicle import hil_codec
+
+RECENT_FRAMES = 64
+
+
+class FrameKind(enum.Enum):
+    NEW = "new"
+    DUPLICATE = "duplicate"
+    RESTART = "restart"
+    MALFORMED = "malformed"
+
+
+@dataclass(frozen=True)
+class Received:
+    kind: FrameKind
+    messages: list[mavlink.MAVLink_message]  # everything parsed (for the tlog)
+    errors: list[str]
+    sample: SensorSample | None = None
+    compass_theta_rad: float = float("nan")
+    time_usec: int = -1
+    distance: mavlink.MAVLink_message | None = None  # the raw DISTANCE_SENSOR (for re-publishing)
+    sensor: mavlink.MAVLink_message | None = None  # the raw HIL_SENSOR (pressure, temperature)
+
+
+class SimSession:
+    """Frame counter, last datagram (for retransmission) and reply classification."""
+
+    def __init__(self, *, sysid: int, lockstep: bool, compid: int = mavlink.MAV_COMP_ID_AUTOPILOT1) -> None:
+        self.lockstep = lockstep
+        self._mav = hil_codec.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._parser = hil_codec.new_parser()
+        self.counter = 0
+        self._last_datagram: bytes | None = None
+        self.last_time_usec: int | None = None
+        self._recent: deque[int] = deque(maxlen=RECENT_FRAMES)
+        self.awaiting_reply = False
+        self.frames = 0
+        self.duplicates = 0
+        self.restarts = 0
+        self.retransmissions = 0
+
+    # --- out ----------------------------------------------------------------------------------
+    def command(self, cmd: ActuatorCommand, *, time_usec: int, base_mode: int = 0) -> bytes:
+        """A new actuator frame (next counter) answering the frame at ``time_usec``."""
+        self.counter += 1
+        if self.counter > hil_codec.FRAME_COUNTER_MAX:
+            # 2^24 frames = 19 days at 10 Hz; wrapping to 1 would reset the simulator.
+            raise OverflowError("frame counter exhausted")
+        self._last_datagram = hil_codec.encode_actuator_command(
+            cmd, self.counter, max(time_usec, 0), self.lockstep, mav=self._mav, base_mode=base_mode
+        )
+        self.awaiting_reply = True
+        return self._last_datagram
+
+    def retransmission(self) -> bytes | None:
+        """The last frame again, same counter (the simulator will not step twice for it)."""
+        if self._last_datagram is not None:
+            self.retransmissions += 1
+        return self._last_datagram
+
+    # --- in -----------------------------------------------------------------------------------
+    def receive(self, datagram: bytes) -> Received:
+        parsed = hil_codec.parse_datagram(self._parser, datagram)
+        sensor = distance = None
+        for msg in parsed.messages:
+            msg_id = msg.get_msgId()
+            if msg_id == hil_codec.MSG_ID_HIL_SENSOR:
+                sensor = msg
+            elif msg_id == hil_codec.MSG_ID_DISTANCE_SENSOR:
+                distance = msg
+        if sensor is None:
+            return Received(FrameKind.MALFORMED, parsed.messages, parsed.errors + ["no HIL_SENSOR"])
+        try:
+            frame = hil_codec.decode_sensor_frame(parsed.messages)
+        except hil_codec.CodecError as exc:
+            return Received(FrameKind.MALFORMED, parsed.messages, parsed.errors + [str(exc)])
+        t = int(sensor.time_usec)
+        if self.last_time_usec is None or t > self.last_time_usec:
+            kind = FrameKind.NEW
+        elif t in self._recent:
+            kind = FrameKind.DUPLICATE
+        else:
+            kind = FrameKind.RESTART
+        if kind is FrameKind.DUPLICATE:
+            self.duplicates += 1
+        else:
+            if kind is FrameKind.RESTART:
+                self.restarts += 1
+                self._recent.clear()
+            self.last_time_usec = t
+            self._recent.append(t)
+            self.awaiting_reply = False
+            self.frames += 1
+        return Received(
+            kind,
+            parsed.messages,
+            parsed.errors,
+            sample=frame.sample,
+            compass_theta_rad=frame.mag_theta_rad,
+            time_usec=t,
+            distance=distance,
+            sensor=sensor,
+        )

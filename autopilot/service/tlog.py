@@ -1,0 +1,95 @@
+"""Telemetry logs in the standard ``.tlog`` format: every MAVLink packet in and out.
+
+A ``.tlog`` (QGroundControl / MAVProxy / Mission Planner) is a plain concatenation of records,
+each an 8-byte big-endian timestamp in microseconds since the Unix epoch followed by one raw
+MAVLink packet. ``pymavlink.mavutil.mavlink_connection(path)`` and ``mavlogdump.py`` read it.
+
+Timestamps are wall-clock time (what the format means and what the tools display); the
+simulation time of a sensor frame is inside its messages (``time_usec`` / ``time_boot_ms``).
+Writes are buffered and flushed by :meth:`TlogWriter.flush` (the service calls it about once a
+second and on exit), so logging costs no system call per packet.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_vehicle import hil_codec  # the pure SITL codec: robust datagram parsing
+
+log = logging.getLogger(__name__)
+
+_STAMP = struct.Struct(">Q")
+_V2_MAGIC = 0xFD
+_V1_MAGIC = 0xFE
+
+
+class TlogWriter:
+    """Append MAVLink packets with a wall-clock timestamp to a ``.tlog`` file."""
+
+    def __init__(self, path: Path, *, clock_s: Callable[[], float] = time.time) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "ab", buffering=1 << 16)
+        self._clock_s = clock_s
+        self.packets = 0
+
+    def write(self, packet: bytes) -> None:
+        """Log one raw MAVLink packet (header to CRC/signature)."""
+        if self._file.closed:
+            return
+        self._file.write(_STAMP.pack(int(self._clock_s() * 1e6)) + packet)
+        self.packets += 1
+
+    def write_message(self, msg: mavlink.MAVLink_message) -> None:
+        buf = msg.get_msgbuf()
+        if buf:
+            self.write(bytes(buf))
+
+    def flush(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            log.info("tlog %s: %d packets", self.path, self.packets)
+
+
+def packet_length(header: bytes) -> int | None:
+    """Total length of the MAVLink packet starting with ``header`` (>= 3 bytes), or None."""
+    if len(header) < 3:
+        return None
+    if header[0] == _V2_MAGIC:
+        signed = bool(header[2] & mavlink.MAVLINK_IFLAG_SIGNED)
+        return 10 + header[1] + 2 + (13 if signed else 0)
+    if header[0] == _V1_MAGIC:
+        return 6 + header[1] + 2
+    return None
+
+
+def read_tlog(path: Path) -> Iterator[tuple[float, mavlink.MAVLink_message]]:
+    """(wall time s, message) for every well-formed record of a ``.tlog``; stops at a torn tail.
+
+    A lighter reader than ``mavutil`` for the launcher and tests (no dialect guessing).
+    """
+    parser = hil_codec.new_parser()
+    data = Path(path).read_bytes()
+    pos = 0
+    while pos + 8 + 3 <= len(data):
+        (stamp_us,) = _STAMP.unpack_from(data, pos)
+        length = packet_length(data[pos + 8 : pos + 11])
+        if length is None or pos + 8 + length > len(data):
+            break
+        packet = data[pos + 8 : pos + 8 + length]
+        pos += 8 + length
+        for msg in hil_codec.parse_datagram(parser, packet).messages:
+            yield stamp_us / 1e6, msg

@@ -1,0 +1,141 @@
+"""The autopilot's parameter table and its mapping onto the components' frozen dataclasses.
+
+Every parameter is a real setting of a component; a set is validated twice: by the table's own
+range, then by building the component's parameter dataclass (``ParticleFilterParams``,
+``GuidanceParams``, ``PlannerParams``, ``AutopilotConfig``), whose ValueError message becomes the
+STATUSTEXT of a refused PARAM_SET.
+
+When a new value is used:
+
+- FS_*: immediately;
+- PLN_* and NAV_DEPTH: with the next goal (a route is planned for one depth and one set of
+  planner weights; changing them under a route being flown would not re-plan it);
+- PF_* and GUID_*: at the next GPS (re)initialisation at the surface, where the navigation core
+  is rebuilt with them (immediately while the vehicle is at rest at the surface). AutopilotCore
+  takes its configuration at construction and a particle cloud cannot be moved into a new core,
+  so they cannot change mid-dive.
+
+Defaults are the paper's (M = 200, resampling period 130, alpha 0.3, lambda_G 100, lambda_c 1,
+gamma 1, depth 20 m) except PF_ESS_FRAC = 0.5 and PF_BIAS_EST = 1: the service flies with the
+ESS-triggered resampling and IMU-bias states that made the filter track reliably in the
+localizer's trials (see ``autopilot/localizer.py``); ``lauv-reproduce`` keeps the paper's filter.
+GUID_LOOKAHEAD and GUID_ACC_RAD default to a scale of the map's cell size (4 m and 1.5 m on the
+1 m toy grid, as ``lauv-reproduce``; 400 m and 300 m on the 2 km Salish Sea grid).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from autopilot.core import AutopilotConfig
+from autopilot.guidance import GuidanceParams
+from autopilot.localizer import ParticleFilterParams
+from autopilot.planner import PlannerParams
+from autopilot.service.params import ParamKind, ParamSpec
+from mission.bathymetry import BathymetryMap
+
+AT_SURFACE = "at the next GPS fix at the surface"
+NEXT_GOAL = "with the next goal"
+
+INT = ParamKind.INT32
+REAL = ParamKind.REAL32
+
+FS_GCS_CONTINUE = 0
+FS_GCS_SURFACE = 1
+
+
+def default_lookahead_m(bathymetry: BathymetryMap) -> float:
+    return max(4.0, 0.2 * bathymetry.cell_m)
+
+
+def default_acceptance_radius_m(bathymetry: BathymetryMap) -> float:
+    return max(1.5, 0.15 * bathymetry.cell_m)
+
+
+def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
+    """The table, in the order ground stations list it (grouped by prefix)."""
+    big = 1e6
+    return [
+        ParamSpec(name="SYSID_THISMAV", kind=INT, default=1, min_value=1, max_value=255, read_only=True,
+                  description="MAVLink system id (read-only: set with --sysid)"),
+        ParamSpec(name="NAV_DEPTH", kind=REAL, default=20.0, min_value=0.0, max_value=100.0, units="m",
+                  takes_effect=NEXT_GOAL, description="mission depth a goal is flown at (positive down)"),
+        ParamSpec(name="PF_PARTICLES", kind=INT, default=200, min_value=10, max_value=20000,
+                  takes_effect=AT_SURFACE, description="particle filter: number of particles M"),
+        ParamSpec(name="PF_SONAR_SIGMA", kind=REAL, default=0.5, min_value=0.01, max_value=100.0, units="m",
+                  takes_effect=AT_SURFACE, description="particle filter: sonar likelihood sigma_w (eq. 3)"),
+        ParamSpec(name="PF_RESAMPLE_PER", kind=INT, default=130, min_value=0, max_value=100000,
+                  takes_effect=AT_SURFACE, description="particle filter: resample every N samples (0 = never by period)"),
+        ParamSpec(name="PF_ESS_FRAC", kind=REAL, default=0.5, min_value=0.0, max_value=1.0,
+                  takes_effect=AT_SURFACE, description="particle filter: also resample when ESS < this * M (0 = off)"),
+        ParamSpec(name="PF_BIAS_EST", kind=INT, default=1, min_value=0, max_value=1,
+                  takes_effect=AT_SURFACE, description="particle filter: estimate IMU biases (1) or not (0, the paper)"),
+        ParamSpec(name="PLN_AWARE", kind=INT, default=1, min_value=0, max_value=1, takes_effect=NEXT_GOAL,
+                  description="planner: 1 localization-aware MDP route, 0 shortest route"),
+        ParamSpec(name="PLN_ALPHA", kind=REAL, default=0.3, min_value=0.0, max_value=1.0, takes_effect=NEXT_GOAL,
+                  description="planner: terrain-importance threshold alpha"),
+        ParamSpec(name="PLN_LAMBDA_G", kind=REAL, default=100.0, min_value=0.0, max_value=big, takes_effect=NEXT_GOAL,
+                  description="planner: goal payoff lambda_G"),
+        ParamSpec(name="PLN_LAMBDA_C", kind=REAL, default=1.0, min_value=0.0, max_value=1.0, takes_effect=NEXT_GOAL,
+                  description="planner: per-cell cost lambda_c"),
+        ParamSpec(name="PLN_GAMMA", kind=REAL, default=1.0, min_value=0.0, max_value=1.0, takes_effect=NEXT_GOAL,
+                  description="planner: discount gamma"),
+        ParamSpec(name="PLN_CLEARANCE", kind=REAL, default=2.0, min_value=0.0, max_value=100.0, units="m",
+                  takes_effect=NEXT_GOAL, description="planner: seafloor clearance below the mission depth"),
+        ParamSpec(name="GUID_SPEED", kind=REAL, default=1.0, min_value=0.0, max_value=1.6, units="m/s",
+                  takes_effect=AT_SURFACE, description="guidance: cruise speed (1.6 m/s is full thrust)"),
+        ParamSpec(name="GUID_LOOKAHEAD", kind=REAL, default=default_lookahead_m(bathymetry), min_value=0.0,
+                  max_value=big, units="m", takes_effect=AT_SURFACE, description="guidance: LOS lookahead"),
+        ParamSpec(name="GUID_ACC_RAD", kind=REAL, default=default_acceptance_radius_m(bathymetry), min_value=0.0,
+                  max_value=big, units="m", takes_effect=AT_SURFACE, description="guidance: waypoint acceptance radius"),
+        ParamSpec(name="FS_GCS_ENABLE", kind=INT, default=FS_GCS_CONTINUE, min_value=0, max_value=1,
+                  description="ground-station loss: 0 continue (warn), 1 surface"),
+        ParamSpec(name="FS_GCS_TIMEOUT", kind=REAL, default=5.0, min_value=1.0, max_value=600.0, units="s",
+                  description="ground-station loss after this long without a GCS HEARTBEAT (wall clock)"),
+        ParamSpec(name="FS_SIM_TIMEOUT", kind=REAL, default=2.0, min_value=0.1, max_value=600.0, units="s",
+                  description="simulator loss after this long without a sensor frame (wall clock)"),
+    ]
+
+
+def filter_params(values: Mapping[str, float]) -> ParticleFilterParams:
+    period = int(values["PF_RESAMPLE_PER"])
+    ess = float(values["PF_ESS_FRAC"])
+    return ParticleFilterParams(
+        n_particles=int(values["PF_PARTICLES"]),
+        sonar_sigma_m=float(values["PF_SONAR_SIGMA"]),
+        resample_period=period if period > 0 else None,
+        ess_threshold_fraction=ess if ess > 0 else None,
+        estimate_imu_bias=bool(int(values["PF_BIAS_EST"])),
+    )
+
+
+def guidance_params(values: Mapping[str, float]) -> GuidanceParams:
+    return GuidanceParams(
+        cruise_speed_m_s=float(values["GUID_SPEED"]),
+        lookahead_m=float(values["GUID_LOOKAHEAD"]),
+        acceptance_radius_m=float(values["GUID_ACC_RAD"]),
+    )
+
+
+def planner_params(values: Mapping[str, float]) -> PlannerParams:
+    return PlannerParams(
+        alpha=float(values["PLN_ALPHA"]),
+        lambda_goal=float(values["PLN_LAMBDA_G"]),
+        lambda_cost=float(values["PLN_LAMBDA_C"]),
+        gamma=float(values["PLN_GAMMA"]),
+        clearance_m=float(values["PLN_CLEARANCE"]),
+    )
+
+
+def autopilot_config(values: Mapping[str, float]) -> AutopilotConfig:
+    return AutopilotConfig(
+        filter=filter_params(values),
+        guidance=guidance_params(values),
+        vehicle_depth_m=float(values["NAV_DEPTH"]),
+    )
+
+
+def validate(values: Mapping[str, float]) -> None:
+    """Raise the components' ValueError if the table would not build their configurations."""
+    autopilot_config(values)
+    planner_params(values)
