@@ -91,6 +91,8 @@ def run_closed_loop(
         imu=settings.imu,
     )
     core = AutopilotCore(config, bathymetry, np.random.default_rng(ap_seq))
+    # The known initial pose of the paper (a GPS fix before the dive); not the running truth.
+    core.initialise(east_m=float(start[0]), north_m=float(start[1]), theta_rad=start_theta_rad)
     dt = settings.dt_s
     if settings.calibration_s > 0:
         cal = ImuCalibration()
@@ -99,8 +101,6 @@ def run_closed_loop(
             cal.add(sim.step(rest, dt))
         core.apply_calibration(cal, east_m=float(start[0]), north_m=float(start[1]), theta_rad=start_theta_rad)
     t0 = sim.time_s
-    # The known initial pose of the paper (a GPS fix before the dive); not the running truth.
-    core.initialise(east_m=float(start[0]), north_m=float(start[1]), theta_rad=start_theta_rad)
     core.set_route(waypoints_en_m)
 
     n_max = int(math.ceil(settings.max_time_s / dt))

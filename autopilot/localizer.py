@@ -483,7 +483,7 @@ class ParticleFilter:
         ess = self.effective_sample_size()
         self._ess_collapsed = ess < p.min_ess_fraction * m
         if self._ess_collapsed:
-            logger.info("ESS collapsed to %.1f of %d particles at resampling", ess, m)
+            logger.debug("ESS collapsed to %.1f of %d particles at resampling", ess, m)
         weights = np.exp(self._log_w - self._log_w.max())
         weights /= weights.sum()
         indices = self._resample(weights, self._rng, m)
@@ -551,7 +551,7 @@ class ParticleFilter:
         ess = float(1.0 / (w @ w))
         localised = spread <= p.not_localised_spread_m and not self._ess_collapsed
         if localised != self._was_localised:
-            logger.info(
+            logger.debug(
                 "particle filter %s (spread %.2f m, ESS %.1f)",
                 "localised" if localised else "NOT localised",
                 spread,

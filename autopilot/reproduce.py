@@ -63,6 +63,9 @@ class Scenario:
             raise ValueError(f"planner must be one of {PLANNERS}, got {self.planner!r}")
 
 
+_DENSITY_SCALE_1HZ = math.sqrt(0.02 / 1.0)
+
+
 def _paper_pair(base: Scenario) -> list[Scenario]:
     return [replace(base, name=f"{base.name}-{p}", planner=p) for p in PLANNERS]
 
@@ -76,8 +79,8 @@ def default_scenarios() -> list[Scenario]:
         goal_en_m=builtin_maps.TOY_GOAL_EN_M,
         start_theta_rad=0.0,
         dt_s=0.02,
-        cruise_speed_m_s=1.0,
-        lookahead_m=4.0,
+        cruise_speed_m_s=1.5,
+        lookahead_m=5.0,
         acceptance_radius_m=1.0,
         goal_radius_m=3.0,
         description="paper Figs. 3-4: toy map, (15, 15) -> (60, 25), 1 m cells",
@@ -88,8 +91,20 @@ def default_scenarios() -> list[Scenario]:
         planner="shortest",
         start_en_m=builtin_maps.SALISH_START_EN_M,
         goal_en_m=builtin_maps.SALISH_GOAL_EN_M,
-        start_theta_rad=0.0,
+        start_theta_rad=math.pi,  # pointing west, towards the goal
+        # 1 Hz over a ~4 h route keeps the run short. Table 1's sigmas are read as per-sample
+        # values at the toy runs' 50 Hz; the same noise density sampled at 1 Hz has sigmas
+        # smaller by sqrt(0.02 / 1) = 0.14 (an IMU averages its internal samples), for the
+        # sensors and for the filter's process noise alike. Biases do not scale.
         dt_s=1.0,
+        imu=ImuNoise(accel_sigma_m_s2=0.001 * _DENSITY_SCALE_1HZ, gyro_sigma_rad_s=0.1 * _DENSITY_SCALE_1HZ),
+        filter=terrain_nav_filter_params(
+            accel_noise_m_s2=0.02 * _DENSITY_SCALE_1HZ,
+            gyro_noise_rad_s=0.1 * _DENSITY_SCALE_1HZ,
+            position_noise_m=0.02 / _DENSITY_SCALE_1HZ,
+        ),
+        time_budget_factor=2.0,
+        calibration_s=60.0,
         cruise_speed_m_s=1.5,
         lookahead_m=400.0,
         acceptance_radius_m=300.0,
@@ -232,13 +247,13 @@ def run(
 
 def markdown_table(rows: list[dict]) -> str:
     head = (
-        "| scenario | planner | seeds | rmse_m (mean ± sd) | final_error_m | max_error_m | path_length_m | reached_goal | grounded |\n"
-        "|---|---|---|---|---|---|---|---|---|"
+        "| scenario | planner | seeds | rmse_m (mean ± sd) | rmse_m median | final_error_m | max_error_m | path_length_m | reached_goal | grounded |\n"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [head]
     for r in rows:
         lines.append(
-            f"| {r['scenario']} | {r['planner']} | {r['seeds']} | {r['rmse_m']:.2f} ± {r['rmse_std_m']:.2f} | "
+            f"| {r['scenario']} | {r['planner']} | {r['seeds']} | {r['rmse_m']:.2f} ± {r['rmse_std_m']:.2f} | {r['rmse_median_m']:.2f} | "
             f"{r['final_error_m']:.2f} | {r['max_error_m']:.2f} | {r['path_length_m']:.1f} | "
             f"{r['reached_goal']:.2f} | {r['grounded']:.2f} |"
         )

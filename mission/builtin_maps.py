@@ -21,12 +21,13 @@ Sea, 48.0..50.0 N, 126.0..122.0 W, 91 x 120 nodes, latitudes evenly spaced in Me
 so about 2.4 km north-south and 2.4 km east-west). Sea cells only (elevation < 0), regridded with
 :func:`mission.map_io.regrid_geographic` onto 2000 m cells (slightly finer than the source, so no
 sounding is averaged away) in a local tangent frame centred on the grid centre (49.0003 N,
-123.99995 W). The experiment route runs due east along the floor of the Strait of Juan de Fuca:
-start (-14000, -78000) m (48.2987 N, 124.1886 W), goal (18000, -78000) m (48.2986 N, 123.7574 W),
-32 km. Along it the depth stays between 176 and 206 m and M_I stays below 0.03; the basin flanks
-(M_I > 0.3) lie 2.8-6 km to either side and beyond both ends. (The Strait of Georgia was
-considered first, but at this resolution its floor is V-shaped: no 30 km straight route there
-is flat over more than 55 % of its length.)
+123.99995 W). The experiment route (chosen by planning 1,500 random start/goal pairs 16-40 km
+apart and keeping the pair whose localization-aware route gains the most informative cells over
+the shortest route, with the shortest route at least 70 % flat) runs west along the Strait of
+Juan de Fuca: start (-40000, -60000) m (48.4595 N, 124.5408 W), goal (-60000, -58000) m
+(48.4758 N, 124.8115 W), 20.1 km; along the straight segment the depth stays above 235 m and
+80 % of it has M_I < 0.05, while the localization-aware route (24.1 km) dips south onto the
+strait's flank.
 
 Maps are built once per process (``functools.lru_cache``) and are immutable, so every caller
 shares the same object.
@@ -59,8 +60,8 @@ TOY_GOAL_EN_M = (60.0, 25.0)
 
 # --- salish-sea ---------------------------------------------------------------------------------
 SALISH_CELL_M = 2000.0
-SALISH_START_EN_M = (-14000.0, -78000.0)
-SALISH_GOAL_EN_M = (18000.0, -78000.0)
+SALISH_START_EN_M = (-40000.0, -60000.0)
+SALISH_GOAL_EN_M = (-60000.0, -58000.0)
 SALISH_SAMPLE_DATA = "topobathy.npz"
 
 

@@ -111,7 +111,7 @@ def test_salish_depths_are_plausible(salish):
 def test_salish_route_is_traversable_and_flat(salish):
     start, goal = bm.SALISH_START_EN_M, bm.SALISH_GOAL_EN_M
     length_m = float(np.hypot(goal[0] - start[0], goal[1] - start[1]))
-    assert 30_000.0 <= length_m <= 60_000.0
+    assert 15_000.0 <= length_m <= 60_000.0
     assert salish.depth_at(*start) >= 60.0 and salish.depth_at(*goal) >= 60.0
     east, north = segment_points(start, goal)
     assert np.nanmin(salish.depth_at(east, north)) > 30.0
