@@ -66,6 +66,13 @@ def plot_run(bathy: BathymetryMap, route, result, path: Path, title: str) -> Non
     ax.plot(result.estimate_en_m[:, 0] / s, result.estimate_en_m[:, 1] / s, "r-", lw=1.2, label="estimate")
     ax.plot(wp[0, 0] / s, wp[0, 1] / s, "ko")
     ax.plot(wp[-1, 0] / s, wp[-1, 1] / s, "k*", ms=14)
+    # Zoom on the route and the truth (the estimate may wander far off when lost).
+    pts = np.vstack([wp, result.truth_en_m]) / s
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.15 * max(float(np.max(hi - lo)), 10.0 * bathy.cell_m / s)
+    ext = _extent_km(bathy, s)
+    ax.set_xlim(max(ext[0], lo[0] - pad), min(ext[1], hi[0] + pad))
+    ax.set_ylim(max(ext[2], lo[1] - pad), min(ext[3], hi[1] + pad))
     ax.set_title(f"{title}  (rmse {result.rmse_m:.2f} m, final error {result.final_error_m:.2f} m)")
     ax.set_xlabel(f"east [{unit}]")
     ax.set_ylabel(f"north [{unit}]")
