@@ -1,7 +1,7 @@
 """3-DOF (surge, sway, yaw) LAUV dynamics plus a first-order depth channel.
 
 The model is the paper's (França et al. 2015, eqs. 10-11) with the LAUV numbers of
-``/work/shared/reference/lauv-model.md`` (da Silva et al. 2007 via DUNE, dReal and uuv_simulator):
+the project brief's LAUV reference numbers (lauv-model.md) (da Silva et al. 2007 via DUNE, dReal and uuv_simulator):
 
     ground velocity   [x', y'] = J(theta) [u, v] + current,   theta' = r            (eq. 10)
     body dynamics     M nu' = tau + D(nu) nu [+ couplings + lift + Coriolis]       (eq. 11)
