@@ -9,7 +9,7 @@ from pathlib import Path
 
 from autopilot.service.links import LinkUrl, LinkUrlError
 
-DEFAULT_GCS_URLS = ("udpout://127.0.0.1:14550", "udpin://127.0.0.1:0")  # as PX4 SITL
+DEFAULT_GCS_URLS = ("udpin://127.0.0.1:0", "udpout://127.0.0.1:14550")  # as PX4 SITL
 GCS_FAILSAFE_ACTIONS = ("continue", "surface")
 
 

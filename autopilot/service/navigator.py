@@ -28,19 +28,19 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.core import AutopilotConfig, AutopilotCore
+from autopilot.core import AutopilotConfig, AutopilotCore, ImuCalibration
 from autopilot.guidance import GuidanceOutput
 from autopilot.localizer import NavEstimate
 from autopilot.planner import PlannedRoute, PlanningError, plan_route, plan_shortest_route
 from autopilot.service import tuning
 from autopilot.service.commander import Mode
-from autopilot.service.surface_fix import AveragedFix, SurfaceFixAverager, SurfaceFixParams, bias_posterior_mean
+from autopilot.service.surface_fix import AveragedFix, SurfaceFixAverager, SurfaceFixParams
 from mission.bathymetry import BathymetryMap
 from mission.vehicle_interface import ActuatorCommand, SensorSample
 
@@ -49,9 +49,19 @@ log = logging.getLogger(__name__)
 MAX_DEPTH_M = 100.0  # the LAUV's rating (and the HIL depth channel's full scale)
 MANUAL_INPUT_TIMEOUT_S = 1.0  # wall clock: sticks older than this count as released
 MANUAL_DEPTH_RATE_M_S = 0.5  # full z stick moves the held depth this fast
+LOCALISED_DEBOUNCE_S = 3.0  # simulation time a change of the localised flag must last to be announced
+LOCALISED_WATCH_S = 0.2  # how often (simulation time) the localised flag is looked at
 ZERO_COMMAND = ActuatorCommand(thrust_n=0.0, yaw_torque_n_m=0.0, depth_cmd_m=0.0)
 
 Notice = tuple[int, str]  # (MAV_SEVERITY, text)
+
+
+class ParamSource(Protocol):
+    """The parameter table as the navigator reads it (``ParamTable``)."""
+
+    @property
+    def version(self) -> int: ...
+    def values(self) -> dict[str, float]: ...
 
 
 class GoalRefused(ValueError):
@@ -80,7 +90,7 @@ class Navigator:
     def __init__(
         self,
         bathymetry: BathymetryMap,
-        params: Callable[[], Mapping[str, float]],
+        params: ParamSource,
         rng: np.random.Generator,
         *,
         surface: SurfaceFixParams = SurfaceFixParams(),
@@ -92,7 +102,10 @@ class Navigator:
         self._averager = SurfaceFixAverager(surface)
         self._surface_params = surface
         self._notices: list[Notice] = []
-        self._estimate: NavEstimate | None = None
+        self._estimate_cache: NavEstimate | None = None
+        self._last_watch_s = -math.inf
+        self._config_version = -1
+        self._config_cache: AutopilotConfig | None = None
         self._goal: Goal | None = None
         self._goal_reached = False
         self._following = False
@@ -107,7 +120,12 @@ class Navigator:
         self._depth_rate_m_s = 0.0
         self._home_en_m: tuple[float, float] | None = None
         self._home_frozen = False
-        self._was_localised: bool | None = None
+        self._announced_localised: bool | None = None
+        self._flag_since_s = math.nan
+        self._calibration = ImuCalibration()
+        self._bias_sigmas: tuple[float, float] | None = None
+        self._imu_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._last_average: AveragedFix | None = None  # set while at rest at the surface
         self.imu_ok = True
 
     # --- state for telemetry -------------------------------------------------------------------
@@ -117,7 +135,10 @@ class Navigator:
 
     @property
     def estimate(self) -> NavEstimate | None:
-        return self._estimate
+        """The filter's estimate now (computed on demand: it costs a pass over the particles)."""
+        if self._estimate_cache is None and self._core is not None:
+            self._estimate_cache = self._core.estimate()
+        return self._estimate_cache
 
     @property
     def guidance(self) -> GuidanceOutput | None:
@@ -183,7 +204,8 @@ class Navigator:
             return "no position yet (waiting for a GPS fix)"
         if self._last_sample.gps is not None and not self._averager.complete:
             return f"surface fix settling ({self._averager.duration_s():.0f}/{self._surface_params.settle_s:.0f} s)"
-        if self._estimate is None or not self._estimate.localised:
+        est = self.estimate
+        if est is None or not est.localised:
             return "not localised"
         return None
 
@@ -203,27 +225,29 @@ class Navigator:
     # --- home ------------------------------------------------------------------------------
     def freeze_home(self) -> None:
         """Home = where the dive begins: the estimate when armed."""
-        if self._estimate is not None:
-            self._home_en_m = (self._estimate.east_m, self._estimate.north_m)
+        est = self.estimate
+        if est is not None:
+            self._home_en_m = (est.east_m, est.north_m)
             self._home_frozen = True
 
     # --- goals -----------------------------------------------------------------------------
     def set_goal(self, east_m: float, north_m: float, depth_m: float | None) -> Goal:
         """Plan from the current estimate to the goal; keep the previous goal if this fails."""
-        values = self._params()
+        values = self._params.values()
         if depth_m is None:
             depth_m = float(values["NAV_DEPTH"])
         if not (math.isfinite(east_m) and math.isfinite(north_m)):
             raise GoalRefused(f"goal ({east_m}, {north_m}) is not a finite position")
         if not (math.isfinite(depth_m) and 0.0 <= depth_m <= MAX_DEPTH_M):
             raise GoalRefused(f"goal depth {depth_m:g} m outside 0..{MAX_DEPTH_M:g} m")
-        if self._core is None or self._estimate is None:
+        est = self.estimate
+        if self._core is None or est is None:
             raise GoalRefused("no position estimate yet")
         planner = plan_route if int(values["PLN_AWARE"]) else plan_shortest_route
         try:
             route = planner(
                 self._map,
-                (self._estimate.east_m, self._estimate.north_m),
+                (est.east_m, est.north_m),
                 (east_m, north_m),
                 vehicle_depth_m=depth_m,
                 params=tuning.planner_params(values),
@@ -252,6 +276,10 @@ class Navigator:
     def restart(self) -> None:
         """The simulator restarted (time went back): forget time-based state, keep the filter."""
         self._last_time_s = math.nan
+        self._last_watch_s = -math.inf
+        self._flag_since_s = math.nan
+        self._last_average = None
+        self._calibration = ImuCalibration()
         self._last_active_command_s = -math.inf  # a restarted simulator starts at rest
         self._averager.clear()
         self._gps_time_s = -math.inf
@@ -282,18 +310,24 @@ class Navigator:
             rate = (sample.depth_m - prev.depth_m) / dt
             self._depth_rate_m_s += min(1.0, dt / 1.0) * (rate - self._depth_rate_m_s)  # ~1 s smoothing
         self.imu_ok = all(math.isfinite(v) for v in (sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s))
-        # AutopilotCore.step() split in two (filter step here, guidance in _decide) so that a
-        # surface fix can re-initialise the filter between the two.
+        step_cmd: ActuatorCommand | None = None
         if self._core is not None and math.isfinite(dt) and dt > 0 and self.imu_ok:
-            self._core.filter.step(sample, dt)
+            # Predict + update + guidance on the new estimate (when a route is set).
+            step_cmd = self._core.step(sample, dt)
+        self._estimate_cache = None
         if sample.gps is not None:
-            self._on_fix(sample, compass_theta_rad)
+            if self._on_fix(sample, compass_theta_rad):
+                step_cmd = None  # the filter moved: guidance must run again on the new estimate
         else:
             self._averager.clear()
-        if self._core is not None:
-            self._estimate = self._core.estimate()
-            self._watch_localisation()
-        self._command = self._decide(sample, mode=mode, armed=armed, manual=manual, wall_time_s=wall_time_s)
+            self._calibration = ImuCalibration()
+            self._last_average = None
+        if self._core is not None and not t - self._last_watch_s < LOCALISED_WATCH_S:
+            self._last_watch_s = t
+            self._watch_localisation(t)
+        self._command = self._decide(
+            sample, mode=mode, armed=armed, manual=manual, wall_time_s=wall_time_s, step_cmd=step_cmd
+        )
         if self._command.thrust_n != 0.0 or self._command.yaw_torque_n_m != 0.0:
             self._last_active_command_s = t
         return self._command
@@ -307,92 +341,112 @@ class Navigator:
             self._last_active_command_s = self._last_sample.time_s
         return self._command
 
-    def _watch_localisation(self) -> None:
-        est = self._estimate
+    def _watch_localisation(self, time_s: float) -> None:
+        """STATUSTEXT on a change of the localised flag that lasts LOCALISED_DEBOUNCE_S."""
+        est = self.estimate
         assert est is not None
-        if self._was_localised is not None and est.localised != self._was_localised:
+        if self._announced_localised is None:
+            self._announced_localised = est.localised
+        if est.localised == self._announced_localised:
+            self._flag_since_s = math.nan
+            return
+        if not math.isfinite(self._flag_since_s):
+            self._flag_since_s = time_s
+        if time_s - self._flag_since_s >= LOCALISED_DEBOUNCE_S:
+            self._announced_localised = est.localised
+            self._flag_since_s = math.nan
             if est.localised:
                 self._notices.append((mavlink.MAV_SEVERITY_INFO, f"Localised (spread {est.spread_m:.1f} m)"))
             else:
                 self._notices.append((mavlink.MAV_SEVERITY_WARNING, f"NOT localised (spread {est.spread_m:.1f} m)"))
-        self._was_localised = est.localised
 
-    def _on_fix(self, sample: SensorSample, compass_theta_rad: float) -> None:
+    def _on_fix(self, sample: SensorSample, compass_theta_rad: float) -> bool:
+        """Use a GPS fix; True if the filter was reset."""
         fix = sample.gps
         assert fix is not None
         if not (math.isfinite(fix.lat_deg) and math.isfinite(fix.lon_deg)):
-            return
+            return False
         east, north = (float(v) for v in self._map.to_local(fix.lat_deg, fix.lon_deg))
+        if not (math.isfinite(east) and math.isfinite(north)):
+            return False
         accuracy = fix.horiz_accuracy_m if math.isfinite(fix.horiz_accuracy_m) and fix.horiz_accuracy_m > 0 else 2.5
         at_rest = sample.time_s - self._last_active_command_s >= self._surface_params.rest_after_thrust_s
         theta = compass_theta_rad
         if not math.isfinite(theta):
-            theta = self._estimate.theta_rad if self._estimate is not None else 0.0
+            est = self.estimate
+            theta = est.theta_rad if est is not None else 0.0
         if at_rest:
             avg = self._averager.add(
-                time_s=sample.time_s,
-                east_m=east,
-                north_m=north,
-                accuracy_m=accuracy,
-                compass_theta_rad=compass_theta_rad,
-                accel_u_m_s2=sample.accel_u_m_s2,
-                accel_v_m_s2=sample.accel_v_m_s2,
-                gyro_r_rad_s=sample.gyro_r_rad_s,
+                time_s=sample.time_s, east_m=east, north_m=north, accuracy_m=accuracy, compass_theta_rad=theta
             )
-            self._reset_from_average(avg, theta)
+            self._calibration.add(sample)  # raw readings: at rest they are the biases
+            self._last_average = avg
+            self._reset_at_rest(avg, theta)
             if not self._home_frozen:
                 self._home_en_m = (avg.east_m, avg.north_m)
-            return
+            return True
         self._averager.clear()
-        if self._core is None or (self._estimate is not None and self._estimate.spread_m > 2.0 * accuracy):
+        self._calibration = ImuCalibration()
+        self._last_average = None
+        est = self.estimate
+        if self._core is None or (est is not None and est.spread_m > 2.0 * accuracy):
+            # A fix says more than the filter: restart around it, keeping the IMU calibration.
             self._reset(east, north, theta, sigma_m=accuracy)
             if self._home_en_m is None:
                 self._home_en_m = (east, north)
+            return True
+        return False
 
-    def _reset_from_average(self, avg: AveragedFix, compass_theta_rad: float) -> None:
+    def apply_params(self) -> None:
+        """Parameters changed: rebuild the core now if it would be at the next frame anyway
+        (at rest at the surface), so a change made while simulation time is held applies."""
+        avg = self._last_average
+        if avg is not None and self._core is not None and self._core.config != self._config():
+            self._reset_at_rest(avg, avg.theta_rad if math.isfinite(avg.theta_rad) else self.estimate.theta_rad)
+
+    def _reset_at_rest(self, avg: AveragedFix, compass_theta_rad: float) -> None:
         theta = avg.theta_rad if math.isfinite(avg.theta_rad) else compass_theta_rad
-        config = tuning.autopilot_config(self._params())
-        fp = config.filter
-        accel_bias = (
-            bias_posterior_mean(avg.accel_u_mean_m_s2, avg.accel_var_m2_s4, avg.n, fp.init_sigma_accel_bias_m_s2),
-            bias_posterior_mean(avg.accel_v_mean_m_s2, avg.accel_var_m2_s4, avg.n, fp.init_sigma_accel_bias_m_s2),
-        )
-        gyro_bias = bias_posterior_mean(avg.gyro_mean_rad_s, avg.gyro_var_rad2_s2, avg.n, fp.init_sigma_gyro_bias_rad_s)
-        self._reset(avg.east_m, avg.north_m, theta, sigma_m=avg.sigma_m, accel_bias=accel_bias, gyro_bias=gyro_bias,
-                    config=config)
+        if self._calibration.n_samples >= 2:
+            # AutopilotCore.apply_calibration() with our own position sigma: readings corrected
+            # by the measured biases, the bias states model the residual with a prior of the
+            # calibration's standard errors x 1.5 (its allowance for the bias's wander).
+            self._imu_bias = self._calibration.biases()
+            se_u, se_v, se_g = self._calibration.standard_errors()
+            self._bias_sigmas = (1.5 * max(se_u, se_v), 1.5 * se_g)
+        self._reset(avg.east_m, avg.north_m, theta, sigma_m=avg.sigma_m)
 
-    def _reset(
-        self,
-        east_m: float,
-        north_m: float,
-        theta_rad: float,
-        *,
-        sigma_m: float,
-        accel_bias: tuple[float, float] = (0.0, 0.0),
-        gyro_bias: float = 0.0,
-        config: AutopilotConfig | None = None,
-    ) -> None:
-        config = config if config is not None else tuning.autopilot_config(self._params())
+    def _config(self) -> AutopilotConfig:
+        if self._config_version != self._params.version:
+            self._config_cache = tuning.autopilot_config(self._params.values())
+            self._config_version = self._params.version
+        return self._config_cache
+
+    def _reset(self, east_m: float, north_m: float, theta_rad: float, *, sigma_m: float) -> None:
+        config = self._config()
         if self._core is None or self._core.config != config:
-            first = self._core is None
+            if self._core is not None:
+                log.info("navigation core rebuilt with new parameters")
             self._core = AutopilotCore(config, self._map, self._rng)
             self._core.initialise(east_m=east_m, north_m=north_m, theta_rad=theta_rad)
-            if not first:
-                log.info("navigation core rebuilt with new parameters")
             if self._goal is not None:
                 self._core.set_route(self._goal.route.waypoints_en_m)
+        self._core.set_imu_bias(*self._imu_bias)
+        sa, sg = self._bias_sigmas if self._bias_sigmas is not None else (None, None)
         self._core.filter.reset(
-            east_m,
-            north_m,
-            theta_rad,
-            sigma_east_m=sigma_m,
-            sigma_north_m=sigma_m,
-            accel_bias_m_s2=accel_bias,
-            gyro_bias_rad_s=gyro_bias,
+            east_m, north_m, theta_rad, sigma_east_m=sigma_m, sigma_north_m=sigma_m,
+            sigma_accel_bias_m_s2=sa, sigma_gyro_bias_rad_s=sg,
         )
+        self._estimate_cache = None
 
     def _decide(
-        self, sample: SensorSample, *, mode: Mode, armed: bool, manual: ManualInput | None, wall_time_s: float
+        self,
+        sample: SensorSample,
+        *,
+        mode: Mode,
+        armed: bool,
+        manual: ManualInput | None,
+        wall_time_s: float,
+        step_cmd: ActuatorCommand | None = None,
     ) -> ActuatorCommand:
         self._following = False
         if not armed or mode is Mode.SURFACE or self._core is None:
@@ -403,12 +457,15 @@ class Navigator:
         if mode is Mode.GUIDED and self._goal is not None and not self._goal_reached:
             self._following = True
             self._depth_cmd_m = self._goal.depth_m
-            # The core already stepped the filter; command() runs guidance on the new estimate.
-            cmd = self._core.command(sample.gyro_r_rad_s if self.imu_ok else 0.0)
+            if step_cmd is not None:
+                cmd = step_cmd  # AutopilotCore.step() already ran guidance on this frame's estimate
+            else:
+                yaw_rate = sample.gyro_r_rad_s - self._imu_bias[2] if self.imu_ok else 0.0
+                cmd = self._core.command(yaw_rate)
             if self._core.route_finished:
                 self._goal_reached = True
                 self._following = False
-                est = self._estimate
+                est = self.estimate
                 off = math.hypot(est.east_m - self._goal.east_m, est.north_m - self._goal.north_m) if est else math.nan
                 self._notices.append((mavlink.MAV_SEVERITY_INFO, f"Goal reached ({off:.1f} m by the estimate)"))
                 return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
@@ -418,7 +475,7 @@ class Navigator:
     def _manual(self, sample: SensorSample, manual: ManualInput | None, wall_time_s: float) -> ActuatorCommand:
         if manual is None or wall_time_s - manual.wall_time_s > MANUAL_INPUT_TIMEOUT_S:
             return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
-        cfg = tuning.guidance_params(self._params())
+        cfg = self._config().guidance
         dt = self._frame_dt_s if math.isfinite(self._frame_dt_s) else 0.0
         step_m = manual.depth_rate_fraction * MANUAL_DEPTH_RATE_M_S * dt  # stick up = shallower
         self._depth_cmd_m = min(max(self._depth_cmd_m - step_m, 0.0), MAX_DEPTH_M)

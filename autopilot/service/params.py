@@ -119,6 +119,7 @@ class ParamTable:
         self._values = {s.name: s.normalise(s.default) for s in self._specs}
         self._stored: dict[str, float] = {}
         self._listeners: list[Callable[[str, float], None]] = []
+        self.version = 0  # incremented on every accepted change (lets readers cache derived configs)
         for name, value in (stored or {}).items():
             problem = self._problem(name, value, allow_read_only=False)
             if problem:
@@ -193,6 +194,7 @@ class ParamTable:
         new = spec.normalise(value)
         self._values[name] = new
         self._stored[name] = new
+        self.version += 1
         for callback in self._listeners:
             callback(name, new)
         note = f"{name}: takes effect {spec.takes_effect}" if spec.takes_effect and new != old else None

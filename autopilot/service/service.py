@@ -39,7 +39,7 @@ from autopilot.service.failsafe import GcsLossAction, LinkEvent, LinkState, Watc
 from autopilot.service.gcs_protocol import GcsProtocol, Replies
 from autopilot.service.links import Address, DatagramEndpoint, LinkUrl, bind_host_for, open_endpoint
 from autopilot.service.mavlink_peer import MavlinkPeer
-from autopilot.service.navigator import GoalRefused, ManualInput, Navigator
+from autopilot.service.navigator import ZERO_COMMAND, GoalRefused, ManualInput, Navigator
 from autopilot.service.params import ParamProtocol, ParamStore, ParamTable
 from autopilot.service.ratelimit import RateLimitedLog, TokenBucket
 from autopilot.service.sim_link import FrameKind, Received, SimSession
@@ -110,7 +110,7 @@ class AutopilotService:
         self._param_protocol = ParamProtocol(self.params, self._store)
         seed_seq = np.random.SeedSequence(config.seed)
         log.info("random seed %s", config.seed if config.seed is not None else f"entropy {seed_seq.entropy}")
-        self.navigator = Navigator(bathymetry, self.params.values, np.random.default_rng(seed_seq))
+        self.navigator = Navigator(bathymetry, self.params, np.random.default_rng(seed_seq))
         self.commander = Commander()
         self.session = SimSession(sysid=self.sysid, lockstep=config.lockstep)
         self.protocol = GcsProtocol(self, self._param_protocol)
@@ -132,7 +132,6 @@ class AutopilotService:
         self._links: list[GcsLink] = []
         tlog_path = config.tlog_path or config.state_dir / time.strftime("lauv-autopilot-%Y%m%d-%H%M%S.tlog")
         self.tlog = TlogWriter(tlog_path, clock_s=unix_s)
-        self.finished = asyncio.Event()
 
     # --- lifecycle --------------------------------------------------------------------------
     async def start(self) -> None:
@@ -188,7 +187,6 @@ class AutopilotService:
         if self._sim_endpoint is not None:
             self._sim_endpoint.close()
         self.tlog.close()
-        self.finished.set()
 
     # --- simulator link -----------------------------------------------------------------------
     def _send_sim(self, data: bytes) -> None:
@@ -198,6 +196,10 @@ class AutopilotService:
         self._last_sim_send_s = self._now()
 
     def _send_command(self, cmd: ActuatorCommand, *, time_usec: int) -> None:
+        if not all(math.isfinite(v) for v in (cmd.thrust_n, cmd.yaw_torque_n_m, cmd.depth_cmd_m)):
+            # A bug upstream must not stall lockstep (a refused frame is never answered).
+            self._ratelog(logging.ERROR, "nan-command", "non-finite command %s: sending zero thrust", cmd)
+            cmd = ZERO_COMMAND
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.commander.armed else 0)
         self._send_sim(self.session.command(cmd, time_usec=time_usec, base_mode=base))
 
@@ -220,9 +222,13 @@ class AutopilotService:
         if rx.kind is FrameKind.DUPLICATE:
             return
         if rx.kind is FrameKind.RESTART:
+            # The simulated world started over (the vehicle is back at its start, at the
+            # surface): a route planned in the old one must not be flown on.
             log.warning("simulator restarted (time went back to %.3f s)", rx.time_usec / 1e6)
-            self._text(mavlink.MAV_SEVERITY_WARNING, "Simulator restarted: surface fix again")
+            self.commander.force_mode(Mode.SURFACE)
+            self.navigator.clear_goal()
             self.navigator.restart()
+            self._text(mavlink.MAV_SEVERITY_WARNING, "Simulator restarted: SURFACE, surface fix again")
         self._on_frame(rx, now)
 
     def _on_frame(self, rx: Received, now: float) -> None:
@@ -239,14 +245,20 @@ class AutopilotService:
             st.pressure_hpa = float(rx.sensor.abs_pressure)
             st.temperature_c = float(rx.sensor.temperature)
         self._compass_ok = math.isfinite(rx.compass_theta_rad)
-        cmd = self.navigator.on_frame(
-            rx.sample,
-            rx.compass_theta_rad,
-            mode=self.commander.mode,
-            armed=self.commander.armed,
-            manual=self._manual,
-            wall_time_s=now,
-        )
+        try:
+            cmd = self.navigator.on_frame(
+                rx.sample,
+                rx.compass_theta_rad,
+                mode=self.commander.mode,
+                armed=self.commander.armed,
+                manual=self._manual,
+                wall_time_s=now,
+            )
+        except Exception:  # the frame must still be answered, or lockstep stops for good
+            self._ratelog(logging.ERROR, "frame-error", "error handling the sensor frame at %.3f s: zero thrust",
+                          rx.time_usec / 1e6)
+            log.debug("traceback", exc_info=True)
+            cmd = ZERO_COMMAND
         self._after_decision()
         if not self._ready:
             self._ready = True
@@ -260,9 +272,10 @@ class AutopilotService:
         self._send_command(cmd, time_usec=rx.time_usec)
 
     def _after_decision(self) -> None:
+        # Per frame only the notices; the telemetry record is refreshed by the tick and on
+        # request (it costs an estimate, and frames come much faster than telemetry goes out).
         for severity, text in self.navigator.drain_notices():
             self._text(severity, text)
-        self._refresh_state()
 
     def _wake(self) -> None:
         """Something a GCS did may change the command: re-decide on the held frame."""
@@ -362,7 +375,6 @@ class AutopilotService:
         st.goal_en_m = (nav.goal.east_m, nav.goal.north_m) if nav.goal is not None else None
         st.home_en_m = nav.home_en_m
         st.sonar_range_m = sample.sonar_range_m if sample is not None else math.nan
-        st.comm_errors = self.state.comm_errors
         prearm = self.prearm_problem()
         st.health = SensorHealth(
             imu=fresh and nav.imu_ok,
@@ -464,6 +476,7 @@ class AutopilotService:
 
     # --- parameters ---------------------------------------------------------------------------
     def _on_param(self, name: str, value: float) -> None:
+        self.navigator.apply_params()
         if name == "FS_SIM_TIMEOUT":
             self._sim_watchdog.timeout_s = value
         elif name == "FS_GCS_TIMEOUT":

@@ -16,8 +16,8 @@ Classifying what arrives by its absolute time (never by counting frames):
   was restarted (it starts again near t = 0 and steps on whatever counter it sees first);
 - MALFORMED: not a sensor frame.
 
-HIL_STATE_QUATERNION (ground truth) is decoded by the codec but dropped here: it is logged to
-the tlog as received and never reaches the estimator or guidance.
+HIL_STATE_QUATERNION (ground truth) is removed before the frame is decoded: it is logged to the
+tlog as received and never reaches the estimator or guidance.
 """
 
 from __future__ import annotations
@@ -93,8 +93,12 @@ class SimSession:
     def receive(self, datagram: bytes) -> Received:
         parsed = hil_codec.parse_datagram(self._parser, datagram)
         sensor = distance = None
+        navigation: list[mavlink.MAVLink_message] = []  # the frame without the ground truth
         for msg in parsed.messages:
             msg_id = msg.get_msgId()
+            if msg_id == hil_codec.MSG_ID_HIL_STATE_QUATERNION:
+                continue  # truth: logged by the caller, never decoded for navigation
+            navigation.append(msg)
             if msg_id == hil_codec.MSG_ID_HIL_SENSOR:
                 sensor = msg
             elif msg_id == hil_codec.MSG_ID_DISTANCE_SENSOR:
@@ -102,7 +106,7 @@ class SimSession:
         if sensor is None:
             return Received(FrameKind.MALFORMED, parsed.messages, parsed.errors + ["no HIL_SENSOR"])
         try:
-            frame = hil_codec.decode_sensor_frame(parsed.messages)
+            frame = hil_codec.decode_sensor_frame(navigation)
         except hil_codec.CodecError as exc:
             return Received(FrameKind.MALFORMED, parsed.messages, parsed.errors + [str(exc)])
         t = int(sensor.time_usec)

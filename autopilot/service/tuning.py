@@ -15,19 +15,18 @@ When a new value is used:
   takes its configuration at construction and a particle cloud cannot be moved into a new core,
   so they cannot change mid-dive.
 
-Defaults are the paper's (M = 200, resampling period 130, alpha 0.3, lambda_G 100, lambda_c 1,
-gamma 1, depth 20 m) except PF_ESS_FRAC = 0.5 and PF_BIAS_EST = 1: the service flies with the
-ESS-triggered resampling and IMU-bias states that made the filter track reliably in the
-localizer's trials (see ``autopilot/localizer.py``); ``lauv-reproduce`` keeps the paper's filter.
-GUID_LOOKAHEAD and GUID_ACC_RAD default to a scale of the map's cell size (4 m and 1.5 m on the
-1 m toy grid, as ``lauv-reproduce``; 400 m and 300 m on the 2 km Salish Sea grid).
+Defaults: the filter the autopilot core flies with (:func:`autopilot.core.terrain_nav_filter_params`:
+the paper's M = 200 and resampling period 130, plus per-particle IMU bias states), the paper's
+planner (alpha 0.3, lambda_G 100, lambda_c 1, gamma 1) and depth (20 m). GUID_LOOKAHEAD and
+GUID_ACC_RAD default to a scale of the map's cell size (4 m and 1 m on the 1 m toy grid, as
+``lauv-reproduce``; 400 m and 300 m on the 2 km Salish Sea grid).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 
-from autopilot.core import AutopilotConfig
+from autopilot.core import AutopilotConfig, terrain_nav_filter_params
 from autopilot.guidance import GuidanceParams
 from autopilot.localizer import ParticleFilterParams
 from autopilot.planner import PlannerParams
@@ -49,7 +48,7 @@ def default_lookahead_m(bathymetry: BathymetryMap) -> float:
 
 
 def default_acceptance_radius_m(bathymetry: BathymetryMap) -> float:
-    return max(1.5, 0.15 * bathymetry.cell_m)
+    return max(1.0, 0.15 * bathymetry.cell_m)
 
 
 def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
@@ -66,7 +65,7 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
                   takes_effect=AT_SURFACE, description="particle filter: sonar likelihood sigma_w (eq. 3)"),
         ParamSpec(name="PF_RESAMPLE_PER", kind=INT, default=130, min_value=0, max_value=100000,
                   takes_effect=AT_SURFACE, description="particle filter: resample every N samples (0 = never by period)"),
-        ParamSpec(name="PF_ESS_FRAC", kind=REAL, default=0.5, min_value=0.0, max_value=1.0,
+        ParamSpec(name="PF_ESS_FRAC", kind=REAL, default=0.0, min_value=0.0, max_value=1.0,
                   takes_effect=AT_SURFACE, description="particle filter: also resample when ESS < this * M (0 = off)"),
         ParamSpec(name="PF_BIAS_EST", kind=INT, default=1, min_value=0, max_value=1,
                   takes_effect=AT_SURFACE, description="particle filter: estimate IMU biases (1) or not (0, the paper)"),
@@ -100,7 +99,7 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
 def filter_params(values: Mapping[str, float]) -> ParticleFilterParams:
     period = int(values["PF_RESAMPLE_PER"])
     ess = float(values["PF_ESS_FRAC"])
-    return ParticleFilterParams(
+    return terrain_nav_filter_params(
         n_particles=int(values["PF_PARTICLES"]),
         sonar_sigma_m=float(values["PF_SONAR_SIGMA"]),
         resample_period=period if period > 0 else None,

@@ -1,0 +1,205 @@
+"""A minimal synchronous ground station: pymavlink's MAVLink 2 dialect over one UDP socket.
+
+It talks to the autopilot's ``udpin`` port from an OS-chosen loopback port, sends a GCS
+HEARTBEAT every second while it is polling, keeps the latest message of every type and every
+STATUSTEXT, and offers the request/response patterns a GCS uses (command -> COMMAND_ACK,
+PARAM_* -> PARAM_VALUE). Every wait has a timeout; nothing here loops unbounded.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+from collections import deque
+from collections.abc import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_vehicle import hil_codec
+
+Message = mavlink.MAVLink_message
+
+
+class GcsTimeout(TimeoutError):
+    pass
+
+
+class GcsClient:
+    def __init__(
+        self,
+        port: int,
+        *,
+        host: str = "127.0.0.1",
+        sysid: int = 255,
+        compid: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
+        target_system: int = 1,
+        target_component: int = 1,
+        heartbeat_interval_s: float = 1.0,
+    ) -> None:
+        self.address = (host, port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._parser = hil_codec.new_parser()
+        self.target_system = target_system
+        self.target_component = target_component
+        self.heartbeat_interval_s = heartbeat_interval_s
+        self.send_heartbeats = True
+        self.last_heartbeat_s = -math.inf
+        self.latest: dict[str, Message] = {}
+        self.texts: list[tuple[int, str]] = []
+        self.received: deque[Message] = deque(maxlen=20000)
+        self.on_message: Callable[[Message], None] | None = None
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> GcsClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- sending --------------------------------------------------------------------------------
+    def send_raw(self, data: bytes) -> None:
+        self.sock.sendto(data, self.address)
+
+    def send(self, msg: Message) -> None:
+        data = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.send_raw(data)
+
+    def heartbeat(self) -> None:
+        self.send(mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+        self.last_heartbeat_s = time.monotonic()
+
+    # --- receiving ------------------------------------------------------------------------------
+    def _receive_once(self, timeout_s: float) -> list[Message]:
+        if self.send_heartbeats and time.monotonic() - self.last_heartbeat_s >= self.heartbeat_interval_s:
+            self.heartbeat()
+        self.sock.settimeout(max(timeout_s, 1e-4))
+        try:
+            data, _ = self.sock.recvfrom(65535)
+        except (socket.timeout, BlockingIOError):
+            return []
+        msgs = hil_codec.parse_datagram(self._parser, data).messages
+        for msg in msgs:
+            self.latest[msg.get_type()] = msg
+            self.received.append(msg)
+            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
+                self.texts.append((msg.severity, msg.text))
+            if self.on_message is not None:
+                self.on_message(msg)
+        return msgs
+
+    def poll(self, duration_s: float) -> None:
+        """Receive (and keep heartbeating) for ``duration_s``."""
+        deadline = time.monotonic() + duration_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            self._receive_once(min(remaining, 0.2))
+
+    def wait_for(self, predicate: Callable[[Message], bool] | str, timeout_s: float) -> Message:
+        """The first message (from now on) matching ``predicate`` or of that type name."""
+        if isinstance(predicate, str):
+            name = predicate
+            predicate = lambda m: m.get_type() == name  # noqa: E731
+        deadline = time.monotonic() + timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            for msg in self._receive_once(min(remaining, 0.2)):
+                if predicate(msg):
+                    return msg
+        raise GcsTimeout(f"no matching message within {timeout_s:g} s")
+
+    def wait_heartbeat(self, timeout_s: float = 5.0, *, predicate: Callable[[Message], bool] | None = None) -> Message:
+        def match(m: Message) -> bool:
+            return m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (predicate is None or predicate(m))
+
+        return self.wait_for(match, timeout_s)
+
+    def wait_text(self, fragment: str, timeout_s: float, *, since: int = 0) -> str:
+        """A STATUSTEXT containing ``fragment``: among those received from index ``since`` on
+        (already received ones count), else the next one to arrive."""
+        for _, text in self.texts[since:]:
+            if fragment in text:
+                return text
+        msg = self.wait_for(lambda m: m.get_type() == "STATUSTEXT" and fragment in m.text, timeout_s)
+        return msg.text
+
+    # --- requests -------------------------------------------------------------------------------
+    def command_long(self, command: int, *params: float, timeout_s: float = 2.0, retries: int = 3) -> Message:
+        p = list(params) + [0.0] * (7 - len(params))
+        for attempt in range(retries):
+            self.send(mavlink.MAVLink_command_long_message(
+                self.target_system, self.target_component, command, attempt, *p))
+            try:
+                return self.wait_for(
+                    lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout_s)
+            except GcsTimeout:
+                continue
+        raise GcsTimeout(f"no COMMAND_ACK for command {command} after {retries} tries")
+
+    def command_int(
+        self, command: int, *, frame: int = mavlink.MAV_FRAME_GLOBAL_INT, params: tuple = (0, 0, 0, 0),
+        x: int = 0, y: int = 0, z: float = 0.0, timeout_s: float = 2.0, retries: int = 3,
+    ) -> Message:
+        p = list(params) + [0.0] * (4 - len(params))
+        for _ in range(retries):
+            self.send(mavlink.MAVLink_command_int_message(
+                self.target_system, self.target_component, frame, command, 0, 0, *p, x, y, z))
+            try:
+                return self.wait_for(
+                    lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout_s)
+            except GcsTimeout:
+                continue
+        raise GcsTimeout(f"no COMMAND_ACK for command {command} after {retries} tries")
+
+    def arm(self, *, force: bool = False) -> Message:
+        return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0)
+
+    def disarm(self) -> Message:
+        return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+
+    def set_mode(self, custom_mode: int) -> Message:
+        return self.command_long(
+            mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode)
+
+    def goal_local_ned(self, north_m: float, east_m: float, depth_m: float | None = None) -> None:
+        mask = 0b110111111000 | (mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE if depth_m is None else 0)
+        self.send(mavlink.MAVLink_set_position_target_local_ned_message(
+            0, self.target_system, self.target_component, mavlink.MAV_FRAME_LOCAL_NED, mask,
+            north_m, east_m, depth_m or 0.0, 0, 0, 0, 0, 0, 0, 0, 0))
+
+    def goal_global(self, lat_deg: float, lon_deg: float, depth_m: float | None = None) -> None:
+        mask = 0b110111111000 | (mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE if depth_m is None else 0)
+        self.send(mavlink.MAVLink_set_position_target_global_int_message(
+            0, self.target_system, self.target_component, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask,
+            int(round(lat_deg * 1e7)), int(round(lon_deg * 1e7)), -(depth_m or 0.0), 0, 0, 0, 0, 0, 0, 0, 0))
+
+    def param_read(self, name: str | None = None, index: int = -1, timeout_s: float = 2.0) -> Message:
+        self.send(mavlink.MAVLink_param_request_read_message(
+            self.target_system, self.target_component, (name or "").encode(), index))
+        if name is not None:
+            return self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, timeout_s)
+        return self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_index == index, timeout_s)
+
+    def param_set(self, name: str, value: float, param_type: int = mavlink.MAV_PARAM_TYPE_REAL32,
+                  timeout_s: float = 2.0) -> Message:
+        self.send(mavlink.MAVLink_param_set_message(
+            self.target_system, self.target_component, name.encode(), value, param_type))
+        return self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, timeout_s)
+
+    def param_list(self, timeout_s: float = 5.0) -> dict[int, Message]:
+        self.send(mavlink.MAVLink_param_request_list_message(self.target_system, self.target_component))
+        got: dict[int, Message] = {}
+        count = None
+        deadline = time.monotonic() + timeout_s
+        while (count is None or len(got) < count) and (remaining := deadline - time.monotonic()) > 0:
+            for msg in self._receive_once(min(remaining, 0.2)):
+                if msg.get_type() == "PARAM_VALUE":
+                    got[msg.param_index] = msg
+                    count = msg.param_count
+        if count is None or len(got) < count:
+            raise GcsTimeout(f"parameter list incomplete: {len(got)} of {count}")
+        return got

@@ -1,0 +1,100 @@
+"""``lauv-sitl`` end to end: two real flights of the toy goal with the same seed.
+
+Each run starts lauv-sim and lauv-autopilot as child processes, flies the paper's goal (60, 25)
+as a ground station (arm, GUIDED, SET_POSITION_TARGET_LOCAL_NED) and writes the report. Checked:
+
+- the goal is reached and the estimate (GLOBAL_POSITION_INT as sent) is within 3 m of the truth
+  (HIL_STATE_QUATERNION as received) at arrival, over the same simulation frame;
+- lockstep determinism: the two runs send identical actuator frames (every frame, by counter),
+  see identical truth, and report identical estimates wherever both logged one at the same
+  simulation time (the position stream is paced by the wall clock, so its sample times differ);
+- the autopilot's .tlog reads back with pymavlink's mavutil and holds HEARTBEAT and HIL_SENSOR.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mission.maps import load_map
+from sitl.evaluation import read_trajectories
+
+RUN_TIMEOUT_S = 120
+
+
+def _fly(out: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "sitl", "--out", str(out), "--seed", "4", "--keep-logs", "--no-progress"],
+        capture_output=True, text=True, timeout=RUN_TIMEOUT_S, start_new_session=True,
+    )
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path_factory.mktemp(f"sitl_{name}")
+        proc = _fly(out)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        outs.append((out, proc))
+    return outs
+
+
+def test_report_and_goal_reached(two_runs):
+    out, proc = two_runs[0]
+    rows = json.loads((out / "results.json").read_text())
+    assert len(rows) == 1
+    row = rows[0]
+    for key in ("scenario", "map", "planner", "seeds", "rmse_m", "final_error_m", "max_error_m", "path_length_m",
+                "reached_goal", "real_time_factor"):
+        assert key in row, key
+    assert row["map"] == "toy" and row["planner"] == "localization-aware" and row["seeds"] == 1
+    assert row["reached_goal"] == 1.0
+    assert row["arrived_by"] in ("estimate", "autopilot")  # not the time limit
+    assert row["final_error_m"] < 3.0  # estimate vs truth at arrival
+    assert row["max_error_m"] < 5.0
+    assert 40.0 < row["path_length_m"] < 90.0
+    assert row["real_time_factor"] > 5.0
+    assert (out / "run_sitl-toy.png").stat().st_size > 10_000
+    assert "real-time factor" in proc.stdout
+
+
+def test_same_seed_same_trajectory(two_runs):
+    bathy = load_map("toy")
+    (out_a, _), (out_b, _) = two_runs
+    a = read_trajectories(out_a / "logs" / "autopilot.tlog", bathy)
+    b = read_trajectories(out_b / "logs" / "autopilot.tlog", bathy)
+    # Every actuator frame (computed from the estimate) until the shorter run stopped.
+    n = min(len(a.actuator_frames), len(b.actuator_frames))
+    assert n > 2000  # 20 s of surface fix + about 60 s of flight at 50 Hz
+    assert a.actuator_frames[:n] == b.actuator_frames[:n]
+    # The truth of every common frame.
+    m = min(len(a.truth_time_s), len(b.truth_time_s))
+    assert (a.truth_time_s[:m] == b.truth_time_s[:m]).all()
+    assert (a.truth_en_m[:m] == b.truth_en_m[:m]).all()
+    # The estimates both runs reported at the same simulation time.
+    est_a = dict(zip(a.estimate_time_s.tolist(), map(tuple, a.estimate_en_m.tolist())))
+    est_b = dict(zip(b.estimate_time_s.tolist(), map(tuple, b.estimate_en_m.tolist())))
+    common = sorted(set(est_a) & set(est_b))
+    assert len(common) >= 3
+    assert all(est_a[t] == est_b[t] for t in common)
+
+
+def test_tlog_reads_back_with_mavutil(two_runs):
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    out, _ = two_runs[0]
+    log = mavutil.mavlink_connection(str(out / "logs" / "autopilot.tlog"))
+    types: dict[str, int] = {}
+    while (msg := log.recv_match()) is not None:
+        types[msg.get_type()] = types.get(msg.get_type(), 0) + 1
+    for name in ("HEARTBEAT", "HIL_SENSOR", "HIL_ACTUATOR_CONTROLS", "HIL_STATE_QUATERNION", "GLOBAL_POSITION_INT",
+                 "COMMAND_ACK", "STATUSTEXT"):
+        assert types.get(name, 0) > 0, (name, types)
+    assert types["HIL_SENSOR"] > 2000
