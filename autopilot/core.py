@@ -163,6 +163,11 @@ class AutopilotCore:
     def set_route(self, waypoints_en_m) -> None:
         self._follower = WaypointFollower(waypoints_en_m, self._config.guidance)
 
+    def clear_route(self) -> None:
+        """Drop the route: commands become zero thrust at the configured depth."""
+        self._follower = None
+        self._last_guidance = None
+
     def estimate(self) -> NavEstimate:
         return self.filter.estimate()
 
