@@ -1,0 +1,222 @@
+"""A small blocking MAVLink 2 UDP link for ground-station tools (``lauv-mission``, benchmarks).
+
+URL forms (the PX4 / MAVSDK spelling, as ``lauv-autopilot --gcs`` takes them):
+
+- ``udpout://HOST:PORT``: send to a vehicle listening at HOST:PORT (e.g. the autopilot's udpin
+  port) from an OS-chosen local port; replies come back to that port;
+- ``udpin://HOST:PORT``: bind HOST:PORT (port 0 = chosen by the OS, see ``local_url``) and talk
+  to whoever sends MAVLink to it (the latest sender of a well-formed packet), e.g. an autopilot
+  with ``--gcs udpout://127.0.0.1:PORT``.
+
+Only loopback hosts are accepted unless ``allow_remote``: a ground-station tool should not
+reach onto a network by accident. Hosts are IP literals or ``localhost``; no name resolution.
+
+One pymavlink dialect parser per link (MAVLink parsing is stateful); each datagram is parsed as
+a unit (state reset before and after), so a truncated packet cannot swallow the next datagram.
+Packing advances our sequence number (``msg.pack`` alone does not). Time comes from an injected
+clock so that the callers' timeouts are testable.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import re
+import select
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+from pymavlink.dialects.v20 import common as mavlink
+
+log = logging.getLogger(__name__)
+
+Scheme = Literal["udpin", "udpout"]
+_URL_RE = re.compile(r"^(?P<scheme>[a-z]+)://(?:\[(?P<v6>[^\]]+)\]|(?P<host>[^:/\[\]]+)):(?P<port>\d{1,5})$")
+MAX_DATAGRAM = 65535
+
+
+class LinkUrlError(ValueError):
+    """A link URL that cannot be used; the message says why."""
+
+
+def is_loopback_host(host: str) -> bool:
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkUrl:
+    scheme: Scheme
+    host: str
+    port: int
+
+    def __post_init__(self) -> None:
+        if self.scheme not in ("udpin", "udpout"):
+            raise LinkUrlError(f"unknown link scheme {self.scheme!r} (udpin or udpout)")
+        if not 0 <= self.port <= 65535:
+            raise LinkUrlError(f"port must be in 0..65535, got {self.port}")
+        if self.scheme == "udpout" and self.port == 0:
+            raise LinkUrlError("udpout:// needs the vehicle's port, got 0")
+        if self.host.lower() != "localhost":
+            try:
+                ipaddress.ip_address(self.host)
+            except ValueError:
+                raise LinkUrlError(f"host must be an IP address or localhost, got {self.host!r}") from None
+
+    @property
+    def ip(self) -> str:
+        return "127.0.0.1" if self.host.lower() == "localhost" else self.host
+
+    @property
+    def is_ipv6(self) -> bool:
+        return ":" in self.ip
+
+    @property
+    def is_loopback(self) -> bool:
+        return is_loopback_host(self.host)
+
+    def __str__(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"{self.scheme}://{host}:{self.port}"
+
+
+def parse_link_url(text: str, *, allow_remote: bool = False) -> LinkUrl:
+    """``udpin://HOST:PORT`` or ``udpout://HOST:PORT``; remote hosts only with ``allow_remote``."""
+    m = _URL_RE.match(text.strip())
+    if m is None:
+        raise LinkUrlError(f"expected udpin://HOST:PORT or udpout://HOST:PORT, got {text!r}")
+    if m["scheme"] not in ("udpin", "udpout"):
+        raise LinkUrlError(f"scheme {m['scheme']!r} not supported (udpin or udpout), got {text!r}")
+    url = LinkUrl(scheme=m["scheme"], host=m["v6"] or m["host"], port=int(m["port"]))  # type: ignore[arg-type]
+    if not allow_remote and not url.is_loopback:
+        raise LinkUrlError(f"{url}: {url.host} is not a loopback address (use --allow-remote to permit it)")
+    return url
+
+
+def new_parser() -> mavlink.MAVLink:
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True  # bad bytes become MAVLink_bad_data, not exceptions
+    return mav
+
+
+def _reset(parser: mavlink.MAVLink) -> None:
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+
+def parse_datagram(parser: mavlink.MAVLink, data: bytes) -> tuple[list[mavlink.MAVLink_message], int]:
+    """(well-formed messages, number of bad fragments) of one datagram; never raises."""
+    _reset(parser)
+    try:
+        parsed = parser.parse_buffer(data) or []
+    except Exception:  # pymavlink raises several types on malformed input
+        parsed, errors = [], 1
+    else:
+        errors = 0
+    messages = []
+    for msg in parsed:
+        if isinstance(msg, mavlink.MAVLink_bad_data):
+            errors += 1
+        else:
+            messages.append(msg)
+    if parser.buf_len():
+        errors += 1  # a truncated packet at the end of the datagram
+    _reset(parser)
+    return messages, errors
+
+
+class MavlinkUdpLink:
+    """One UDP socket speaking MAVLink 2 as (``sysid``, ``compid``); blocking with timeouts."""
+
+    def __init__(self, url: LinkUrl, *, sysid: int, compid: int, clock: Callable[[], float] = time.monotonic) -> None:
+        self.url = url
+        self.clock = clock
+        family = socket.AF_INET6 if url.is_ipv6 else socket.AF_INET
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            if url.scheme == "udpin":
+                self._sock.bind((url.ip, url.port))
+                self.peer: tuple | None = None
+            else:
+                if url.is_loopback:
+                    bind_host = "::1" if url.is_ipv6 else "127.0.0.1"
+                else:
+                    bind_host = "::" if url.is_ipv6 else "0.0.0.0"
+                self._sock.bind((bind_host, 0))
+                self.peer = (url.ip, url.port)
+        except OSError:
+            self._sock.close()
+            raise
+        self._sock.setblocking(False)
+        self._packer = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._parser = new_parser()
+        self.rx_errors = 0
+        self.tx_packets = 0
+
+    # --- addresses -------------------------------------------------------------------------------
+    @property
+    def local_address(self) -> tuple[str, int]:
+        name = self._sock.getsockname()
+        return name[0], int(name[1])
+
+    @property
+    def local_url(self) -> str:
+        host, port = self.local_address
+        host = f"[{host}]" if ":" in host else host
+        return f"{self.url.scheme}://{host}:{port}"
+
+    # --- I/O ---------------------------------------------------------------------------------------
+    def send(self, msg: mavlink.MAVLink_message) -> bool:
+        """Pack and send to the peer; False if there is no peer yet (udpin before anyone spoke)."""
+        if self.peer is None:
+            return False
+        data = msg.pack(self._packer)
+        self._packer.seq = (self._packer.seq + 1) % 256
+        try:
+            self._sock.sendto(data, self.peer)
+        except OSError as exc:  # e.g. ICMP unreachable reported on a later call; UDP is lossy anyway
+            log.debug("send to %s failed: %s", self.peer, exc)
+            return False
+        self.tx_packets += 1
+        return True
+
+    def receive(self, timeout_s: float) -> list[mavlink.MAVLink_message]:
+        """Messages of every datagram that arrives within ``timeout_s`` (at least one wait)."""
+        try:
+            ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout_s))
+        except (OSError, ValueError):
+            return []
+        if not ready:
+            return []
+        out: list[mavlink.MAVLink_message] = []
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # ConnectionRefused from an earlier send: nobody listening
+                log.debug("receive: %s", exc)
+                break
+            messages, errors = parse_datagram(self._parser, data)
+            self.rx_errors += errors
+            if messages and self.url.scheme == "udpin":
+                self.peer = addr  # talk to whoever talks to us (the latest well-formed sender)
+            out.extend(messages)
+        return out
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> MavlinkUdpLink:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

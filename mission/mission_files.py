@@ -1,0 +1,461 @@
+"""Mission files: QGC WPL 110 (Mission Planner / MAVProxy text) and QGroundControl ``.plan`` JSON.
+
+Both are read into a :class:`PlanFile` (a :class:`~mission.mission_items.MissionPlan` plus the
+file's planned home) and written from one. A malformed file raises :class:`MissionFileError`,
+whose message names the file, where (``line 7`` or the JSON path ``mission.items[3].params[4]``)
+and the field that is wrong.
+
+**Home.** Line 0 of a WPL file is, by the convention of Mission Planner and ArduPilot, the home
+position, and a ``.plan`` has ``plannedHomePosition``. Home is not a mission item for this vehicle
+(it sets home itself at the surface fix before a dive), so it is never uploaded: WPL line 0 must
+be a NAV_WAYPOINT in a global frame and becomes ``PlanFile.home``; items are the lines after it,
+seq = INDEX - 1. Writers put the given home (the vehicle's HOME_POSITION on download) in line 0 /
+``plannedHomePosition``; without one, WPL line 0 is all zeros and ``plannedHomePosition`` is the
+first global position of the plan at altitude 0 (QGroundControl needs some point to centre on).
+
+**Numbers.** Latitude/longitude are written from the degE7 integers exactly (7 decimals), local
+x/y from the m * 1e4 integers (4 decimals), params and z as the shortest text of their float32;
+so write -> read -> wire is the identity. NaN parameters are ``nan`` in WPL and ``null`` in JSON
+(as QGroundControl writes them).
+
+Values are refused as malformed when the wire cannot carry them (not a number, integers out of
+range) and when a global position is not a position (latitude outside +-90, longitude outside
++-180). Whether the vehicle can fly a plan is not the file's business: that is
+:func:`mission.mission_items.validate_items`, on the vehicle.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from mission.mission_items import (
+    DEG_E7,
+    FRAME_GLOBAL,
+    FRAME_LOCAL_NED,
+    GLOBAL_FRAMES,
+    LOCAL_SCALE,
+    CMD_NAV_WAYPOINT,
+    GeoPosition,
+    ItemConversionError,
+    MissionPlan,
+    WireError,
+    WireItem,
+    check_f32,
+    item_from_wire,
+    legacy_xy_to_int,
+)
+
+FileFormat = Literal["wpl", "plan"]
+WPL_HEADER = "QGC WPL 110"
+WPL_COLUMNS = ("INDEX", "CURRENT", "FRAME", "COMMAND", "P1", "P2", "P3", "P4", "LAT", "LON", "ALT", "AUTOCONTINUE")
+PLAN_FILE_VERSION = 1  # top-level "version" QGroundControl writes
+PLAN_MISSION_VERSION = 2  # "mission.version"
+PLAN_GEOFENCE_VERSION = 2
+PLAN_RALLY_VERSION = 2
+MAV_AUTOPILOT_GENERIC = 0
+MAV_TYPE_SUBMARINE = 12
+
+
+class MissionFileError(ValueError):
+    """A file that cannot be read as a mission; ``where`` and ``field`` locate the problem."""
+
+    def __init__(self, source: str, where: str, problem: str, *, field: str | None = None) -> None:
+        self.source = source
+        self.where = where
+        self.field = field
+        self.problem = problem
+        text = f"{source}: {where}" + (f": {field}" if field else "") + f": {problem}"
+        super().__init__(text)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanFile:
+    """What a mission file holds: the plan, its planned home, and what we do not upload."""
+
+    plan: MissionPlan
+    home: GeoPosition | None = None
+    format: FileFormat = "plan"
+    fence_shapes: int = 0  # .plan geoFence polygons + circles (this vehicle has no fences)
+    rally_points: int = 0
+
+
+# --- number formatting ------------------------------------------------------------------------------
+def _fmt_f32(value: float) -> str:
+    if math.isnan(value):
+        return "nan"
+    if math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    v32 = np.float32(value)
+    if v32 == 0:
+        return "0"
+    if not 1e-6 <= abs(float(v32)) < 1e16:
+        return np.format_float_scientific(v32, unique=True, trim="-")
+    return np.format_float_positional(v32, unique=True, trim="-")
+
+
+def _fmt_scaled(n: int, decimals: int) -> str:
+    """An integer scaled by 10**-decimals, exactly (no float rounding)."""
+    sign = "-" if n < 0 else ""
+    whole, frac = divmod(abs(n), 10**decimals)
+    return f"{sign}{whole}.{frac:0{decimals}d}"
+
+
+def _fmt_xy(frame: int, v: int) -> str:
+    if frame in GLOBAL_FRAMES:
+        return _fmt_scaled(v, 7)
+    if frame == FRAME_LOCAL_NED:
+        return _fmt_scaled(v, 4)
+    return str(v)
+
+
+def _xy_json(frame: int, v: int) -> float | int:
+    if frame in GLOBAL_FRAMES:
+        return v / DEG_E7
+    if frame == FRAME_LOCAL_NED:
+        return v / LOCAL_SCALE
+    return v
+
+
+def _json_f32(value: float) -> float | int | None:
+    if math.isnan(value):
+        return None
+    if value == int(value) and abs(value) < 2**53:
+        return int(value)
+    return float(_fmt_f32(value))
+
+
+# --- QGC WPL 110 ---------------------------------------------------------------------------------------
+def _wpl_number(source: str, line_no: int, column: str, text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise MissionFileError(source, f"line {line_no}", f"{text!r} is not a number", field=column) from None
+    if math.isinf(v):
+        raise MissionFileError(source, f"line {line_no}", f"{text!r} is not finite", field=column)
+    try:
+        return check_f32(column, v)
+    except WireError as exc:
+        raise MissionFileError(source, f"line {line_no}", str(exc), field=column) from None
+
+
+def _wpl_int(source: str, line_no: int, column: str, text: str, lo: int, hi: int) -> int:
+    try:
+        v = float(text)
+    except ValueError:
+        raise MissionFileError(source, f"line {line_no}", f"{text!r} is not an integer", field=column) from None
+    if not (math.isfinite(v) and v == int(v)):
+        raise MissionFileError(source, f"line {line_no}", f"{text!r} is not an integer", field=column)
+    if not lo <= int(v) <= hi:
+        raise MissionFileError(source, f"line {line_no}", f"{int(v)} outside {lo}..{hi}", field=column)
+    return int(v)
+
+
+def _check_lat_lon(frame: int, lat: float, lon: float, fail) -> None:
+    if frame in GLOBAL_FRAMES:
+        if not -90.0 <= lat <= 90.0:
+            fail(0, f"latitude {lat:g} outside -90..90")
+        if not -180.0 <= lon <= 180.0:
+            fail(1, f"longitude {lon:g} outside -180..180")
+
+
+def read_wpl(text: str, *, source: str = "<wpl>") -> PlanFile:
+    """Parse a QGC WPL 110 file (line 0 = home, see the module docstring)."""
+    lines = text.lstrip("\ufeff").splitlines()
+    if not lines or not re.fullmatch(r"QGC WPL 110\s*", lines[0]):
+        got = lines[0][:40] if lines else "an empty file"
+        raise MissionFileError(source, "line 1", f"expected the header {WPL_HEADER!r}, got {got!r}")
+    home: GeoPosition | None = None
+    items: list[WireItem] = []
+    expected_index = 0
+    for line_no, raw in enumerate(lines[1:], start=2):
+        if not raw.strip():
+            continue
+        fields = raw.strip().split("\t") if "\t" in raw else raw.split()
+        fields = [f.strip() for f in fields]
+        if len(fields) != len(WPL_COLUMNS):
+            raise MissionFileError(
+                source, f"line {line_no}",
+                f"expected {len(WPL_COLUMNS)} tab-separated fields ({' '.join(WPL_COLUMNS)}), got {len(fields)}")
+        index = _wpl_int(source, line_no, "INDEX", fields[0], 0, 65536)
+        if index != expected_index:
+            raise MissionFileError(source, f"line {line_no}", f"{index}, expected {expected_index} (indices count up from 0)",
+                                   field="INDEX")
+        current = _wpl_int(source, line_no, "CURRENT", fields[1], 0, 1)
+        frame = _wpl_int(source, line_no, "FRAME", fields[2], 0, 255)
+        command = _wpl_int(source, line_no, "COMMAND", fields[3], 0, 65535)
+        params = [_wpl_number(source, line_no, f"P{i + 1}", fields[4 + i]) for i in range(4)]
+        x_f = _wpl_number(source, line_no, "LAT", fields[8])
+        y_f = _wpl_number(source, line_no, "LON", fields[9])
+        z = _wpl_number(source, line_no, "ALT", fields[10])
+        autocontinue = _wpl_int(source, line_no, "AUTOCONTINUE", fields[11], 0, 1)
+
+        def fail(which: int, why: str, _line=line_no) -> None:
+            raise MissionFileError(source, f"line {_line}", why, field=("LAT", "LON")[which])
+
+        _check_lat_lon(frame, x_f, y_f, fail)
+        try:
+            x, y = legacy_xy_to_int(frame, x_f, y_f)
+        except ItemConversionError as exc:
+            fail(0 if exc.result == 10 else 1, str(exc))
+        if index == 0:
+            if command != CMD_NAV_WAYPOINT or frame not in GLOBAL_FRAMES:
+                raise MissionFileError(
+                    source, f"line {line_no}",
+                    f"line 0 of a QGC WPL file is the home position: it must be a NAV_WAYPOINT (16) in a global "
+                    f"frame {sorted(GLOBAL_FRAMES)}, got command {command} frame {frame}", field="COMMAND/FRAME")
+            home = GeoPosition(lat_deg=x / DEG_E7, lon_deg=y / DEG_E7, depth_m=-z + 0.0, frame=frame)
+        else:
+            items.append(WireItem(seq=index - 1, frame=frame, command=command, current=current, autocontinue=autocontinue,
+                                  param1=params[0], param2=params[1], param3=params[2], param4=params[3],
+                                  x=x, y=y, z=z))
+        expected_index += 1
+    if len(items) > 65535:
+        raise MissionFileError(source, f"line {len(lines)}", f"{len(items)} items, at most 65535")
+    plan = MissionPlan(items=tuple(item_from_wire(w) for w in items))
+    return PlanFile(plan=plan, home=home, format="wpl")
+
+
+def write_wpl(plan: MissionPlan, home: GeoPosition | None = None) -> str:
+    """QGC WPL 110 text: line 0 = ``home`` (zeros if None), then the items."""
+    out = [WPL_HEADER]
+    if home is not None:
+        hx, hy, hz = home.xyz
+        out.append("\t".join(["0", "1", str(home.frame), str(CMD_NAV_WAYPOINT), "0", "0", "0", "0",
+                              _fmt_scaled(hx, 7), _fmt_scaled(hy, 7), _fmt_f32(hz), "1"]))
+    else:
+        out.append("\t".join(["0", "1", str(FRAME_GLOBAL), str(CMD_NAV_WAYPOINT), "0", "0", "0", "0",
+                              "0.0000000", "0.0000000", "0", "1"]))
+    for w in plan.wire_items:
+        out.append("\t".join([
+            str(w.seq + 1), "0", str(w.frame), str(w.command),
+            *(_fmt_f32(p) for p in w.params),
+            _fmt_xy(w.frame, w.x), _fmt_xy(w.frame, w.y), _fmt_f32(w.z), "1" if w.autocontinue else "0",
+        ]))
+    return "\n".join(out) + "\n"
+
+
+# --- QGroundControl .plan -----------------------------------------------------------------------------------
+def _json_number(source: str, path: str, value: Any, *, allow_null: bool = False) -> float:
+    if value is None and allow_null:
+        return math.nan
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise MissionFileError(source, path, f"must be a number{' or null' if allow_null else ''}, got {json.dumps(value)}")
+    v = float(value)
+    if math.isinf(v):
+        raise MissionFileError(source, path, "must be finite")
+    try:
+        return check_f32(path, v)
+    except WireError as exc:
+        raise MissionFileError(source, path, str(exc)) from None
+
+
+def _json_int(source: str, path: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
+        raise MissionFileError(source, path, f"must be an integer, got {json.dumps(value)}")
+    if not lo <= int(value) <= hi:
+        raise MissionFileError(source, path, f"{int(value)} outside {lo}..{hi}")
+    return int(value)
+
+
+def _json_object(source: str, path: str, value: Any) -> dict:
+    if not isinstance(value, dict):
+        raise MissionFileError(source, path, f"must be a JSON object, got {type(value).__name__}")
+    return value
+
+
+def _json_list(source: str, path: str, value: Any) -> list:
+    if not isinstance(value, list):
+        raise MissionFileError(source, path, f"must be a JSON array, got {type(value).__name__}")
+    return value
+
+
+def read_qgc_plan(text: str, *, source: str = "<plan>") -> PlanFile:
+    """Parse a QGroundControl .plan (SimpleItems only; ComplexItems are refused by name)."""
+    try:
+        root = json.loads(text.lstrip("\ufeff"))
+    except json.JSONDecodeError as exc:
+        raise MissionFileError(source, f"line {exc.lineno} column {exc.colno}", f"not valid JSON ({exc.msg})") from None
+    root = _json_object(source, "(top level)", root)
+    if root.get("fileType") != "Plan":
+        raise MissionFileError(source, "fileType", f"must be \"Plan\", got {json.dumps(root.get('fileType'))}")
+    if "version" in root and _json_int(source, "version", root["version"], 0, 1000) != PLAN_FILE_VERSION:
+        raise MissionFileError(source, "version", f"unsupported Plan file version {root['version']} "
+                                                  f"(QGroundControl writes {PLAN_FILE_VERSION})")
+    if "mission" not in root:
+        raise MissionFileError(source, "mission", "missing")
+    mission = _json_object(source, "mission", root["mission"])
+    if "version" in mission and _json_int(source, "mission.version", mission["version"], 0, 1000) != PLAN_MISSION_VERSION:
+        raise MissionFileError(source, "mission.version", f"unsupported mission version {mission['version']} "
+                                                          f"(QGroundControl writes {PLAN_MISSION_VERSION})")
+    raw_items = _json_list(source, "mission.items", mission.get("items"))
+    items: list[WireItem] = []
+    for i, raw in enumerate(raw_items):
+        base = f"mission.items[{i}]"
+        item = _json_object(source, base, raw)
+        kind = item.get("type")
+        if kind == "ComplexItem":
+            complex_type = item.get("complexItemType", "?")
+            raise MissionFileError(
+                source, base,
+                f"ComplexItem ({complex_type}) is not supported: surveys, corridor and structure scans are "
+                f"expanded by QGroundControl only; replace it with simple waypoints", field="type")
+        if kind != "SimpleItem":
+            raise MissionFileError(source, f"{base}.type", f"must be \"SimpleItem\", got {json.dumps(kind)}")
+        command = _json_int(source, f"{base}.command", item.get("command"), 0, 65535)
+        frame = _json_int(source, f"{base}.frame", item.get("frame"), 0, 255)
+        params = _json_list(source, f"{base}.params", item.get("params"))
+        if len(params) != 7:
+            raise MissionFileError(source, f"{base}.params", f"must have 7 entries, got {len(params)}")
+        p = [_json_number(source, f"{base}.params[{k}]", params[k], allow_null=True) for k in range(4)]
+        positional = frame in GLOBAL_FRAMES or frame == FRAME_LOCAL_NED
+        x_f = _json_number(source, f"{base}.params[4]", params[4], allow_null=not positional)
+        y_f = _json_number(source, f"{base}.params[5]", params[5], allow_null=not positional)
+        z = _json_number(source, f"{base}.params[6]", params[6], allow_null=True)
+        auto = item.get("autoContinue", True)
+        if not isinstance(auto, bool):
+            raise MissionFileError(source, f"{base}.autoContinue", f"must be true or false, got {json.dumps(auto)}")
+        if "doJumpId" in item:
+            _json_int(source, f"{base}.doJumpId", item["doJumpId"], 0, 2**31 - 1)
+
+        def fail(which: int, why: str, _base=base) -> None:
+            raise MissionFileError(source, f"{_base}.params[{4 + which}]", why)
+
+        _check_lat_lon(frame, x_f, y_f, fail)
+        try:
+            x, y = legacy_xy_to_int(frame, x_f, y_f)
+        except ItemConversionError as exc:
+            fail(0 if exc.result == 10 else 1, str(exc))
+        items.append(WireItem(seq=i, frame=frame, command=command, autocontinue=int(auto),
+                              param1=p[0], param2=p[1], param3=p[2], param4=p[3], x=x, y=y, z=z))
+    home = None
+    if mission.get("plannedHomePosition") is not None:
+        hp = _json_list(source, "mission.plannedHomePosition", mission["plannedHomePosition"])
+        if len(hp) != 3:
+            raise MissionFileError(source, "mission.plannedHomePosition", f"must be [lat, lon, alt], got {len(hp)} entries")
+        lat = _json_number(source, "mission.plannedHomePosition[0]", hp[0])
+        lon = _json_number(source, "mission.plannedHomePosition[1]", hp[1])
+        alt = _json_number(source, "mission.plannedHomePosition[2]", hp[2], allow_null=True)
+
+        def fail_home(which: int, why: str) -> None:
+            raise MissionFileError(source, f"mission.plannedHomePosition[{which}]", why)
+
+        _check_lat_lon(FRAME_GLOBAL, lat, lon, fail_home)
+        home = GeoPosition(lat_deg=lat, lon_deg=lon, depth_m=0.0 if math.isnan(alt) else -alt + 0.0, frame=FRAME_GLOBAL)
+    fence = root.get("geoFence") or {}
+    fence = _json_object(source, "geoFence", fence)
+    fence_shapes = len(_json_list(source, "geoFence.polygons", fence.get("polygons", [])))
+    fence_shapes += len(_json_list(source, "geoFence.circles", fence.get("circles", [])))
+    rally = _json_object(source, "rallyPoints", root.get("rallyPoints") or {})
+    rally_points = len(_json_list(source, "rallyPoints.points", rally.get("points", [])))
+    plan = MissionPlan(items=tuple(item_from_wire(w) for w in items))
+    return PlanFile(plan=plan, home=home, format="plan", fence_shapes=fence_shapes, rally_points=rally_points)
+
+
+def write_qgc_plan(plan: MissionPlan, home: GeoPosition | None = None) -> str:
+    """A QGroundControl .plan (file version 1, mission version 2) with SimpleItems."""
+    items = []
+    for w in plan.wire_items:
+        params = [_json_f32(v) for v in w.params]
+        params += [_xy_json(w.frame, w.x), _xy_json(w.frame, w.y), _json_f32(w.z)]
+        items.append({
+            "autoContinue": bool(w.autocontinue),
+            "command": w.command,
+            "doJumpId": w.seq + 1,  # QGroundControl numbers its SimpleItems from 1 for DO_JUMP
+            "frame": w.frame,
+            "params": params,
+            "type": "SimpleItem",
+        })
+    if home is not None:
+        hx, hy, hz = home.xyz
+        planned_home = [hx / DEG_E7, hy / DEG_E7, _json_f32(hz)]
+    else:
+        first = next((w for w in plan.wire_items if w.frame in GLOBAL_FRAMES and (w.x, w.y) != (0, 0)), None)
+        planned_home = [first.x / DEG_E7, first.y / DEG_E7, 0] if first is not None else [0, 0, 0]
+    doc = {
+        "fileType": "Plan",
+        "geoFence": {"circles": [], "polygons": [], "version": PLAN_GEOFENCE_VERSION},
+        "groundStation": "lauv-mission",
+        "mission": {
+            "cruiseSpeed": 1,
+            "firmwareType": MAV_AUTOPILOT_GENERIC,
+            "hoverSpeed": 1,
+            "items": items,
+            "plannedHomePosition": planned_home,
+            "vehicleType": MAV_TYPE_SUBMARINE,
+            "version": PLAN_MISSION_VERSION,
+        },
+        "rallyPoints": {"points": [], "version": PLAN_RALLY_VERSION},
+        "version": PLAN_FILE_VERSION,
+    }
+    return json.dumps(doc, indent=4, allow_nan=False) + "\n"
+
+
+# --- files on disk -----------------------------------------------------------------------------------------
+def sniff_format(text: str) -> FileFormat | None:
+    """'wpl' for a QGC WPL header, 'plan' for JSON, None for anything else."""
+    head = text.lstrip("\ufeff").lstrip()
+    if head.startswith("QGC WPL"):
+        return "wpl"
+    if head.startswith("{"):
+        return "plan"
+    return None
+
+
+def parse_mission_text(text: str, *, source: str) -> PlanFile:
+    fmt = sniff_format(text)
+    if fmt == "wpl":
+        return read_wpl(text, source=source)
+    if fmt == "plan":
+        return read_qgc_plan(text, source=source)
+    raise MissionFileError(source, "line 1", "neither a QGC WPL 110 file (first line 'QGC WPL 110') nor a "
+                                             "QGroundControl .plan (JSON object)")
+
+
+def read_mission_file(path: str | os.PathLike[str]) -> PlanFile:
+    """Read a .plan or QGC WPL file, recognised by content (not by extension)."""
+    source = str(path)
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise MissionFileError(source, "file", exc.strerror or str(exc)) from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise MissionFileError(source, f"line {line}", "not UTF-8 text") from None
+    return parse_mission_text(text, source=source)
+
+
+def format_for_path(path: str | os.PathLike[str]) -> FileFormat:
+    """By extension: .plan -> QGroundControl JSON, anything else (.waypoints, .txt) -> QGC WPL."""
+    return "plan" if Path(path).suffix.lower() == ".plan" else "wpl"
+
+
+def write_mission_file(path: str | os.PathLike[str], plan: MissionPlan, home: GeoPosition | None = None,
+                       fmt: FileFormat | None = None) -> None:
+    """Write atomically (temporary file in the same directory, fsync, rename): never half a file."""
+    fmt = fmt or format_for_path(path)
+    text = write_qgc_plan(plan, home) if fmt == "plan" else write_wpl(plan, home)
+    target = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=str(target.parent or Path(".")))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
