@@ -22,14 +22,22 @@ The filter never sees ground truth: its inputs are the IMU, the sonar, the press
 map and the initial fix. Everything is vectorised over particles (no per-particle Python loop);
 the cost of a step is linear in the number of particles (plus O(M log M) only for the stratified
 and multinomial schemes at a resampling).
+
+Two backends compute the same model (``ParticleFilterParams.backend``): ``"numpy"``, the
+reference below, and ``"fast"``, fused numba kernels (:mod:`autopilot.pf_kernels`) that draw the
+process noise from a counter-based generator seeded by the same ``rng`` (equal in distribution,
+not draw by draw). ``"auto"`` (the default) takes the fast one from
+:data:`AUTO_FAST_MIN_PARTICLES` particles on when numba is installed, the reference otherwise.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
 import numbers
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -49,6 +57,7 @@ __all__ = [
     "NavEstimate",
     "ParticleFilter",
     "ParticleFilterParams",
+    "AUTO_FAST_MIN_PARTICLES",
 ]
 
 # Rows of the [D, M] structure-of-arrays particle block: the navigation state, then (when
@@ -66,6 +75,25 @@ STATE_NAMES: tuple[str, ...] = (
 )
 _NAV_DIM = 5
 _DTYPES = {"float64": np.float64, "float32": np.float32}
+_BACKENDS = ("auto", "numpy", "fast")
+# backend="auto" switches to the fused kernels from this many particles on: below it a numpy step
+# takes well under a millisecond anyway, and a process that never gets there never imports numba
+# (an import and a kernel-cache load cost ~0.5 s at process start, see benchmarks/README.md).
+AUTO_FAST_MIN_PARTICLES = 5_000
+_RESET_CHUNK = 65_536  # particles drawn per call at reset: bounded temporaries, same stream
+
+
+def _resolve_backend(params: "ParticleFilterParams") -> str:
+    """"numpy" or "fast" for these parameters (see ParticleFilterParams.backend)."""
+    if params.backend == "numpy":
+        return "numpy"
+    if params.backend == "auto" and params.n_particles < AUTO_FAST_MIN_PARTICLES:
+        return "numpy"
+    if importlib.util.find_spec("numba") is not None:
+        return "fast"
+    if params.backend == "fast":
+        logger.warning("backend='fast' needs numba, which is not installed: using the numpy backend")
+    return "numpy"
 
 
 def _wrap_angle(angle_rad):
@@ -146,6 +174,10 @@ class ParticleFilterParams:
     accel_bias_walk_m_s2: float = 2e-5  # per sample
     gyro_bias_walk_rad_s: float = 2e-5  # per sample
     dtype: str = "float64"  # or "float32" (halves memory; the random stream is the same)
+    # "numpy": the reference implementation in this module; "fast": fused numba kernels (same
+    # model, same parameters, its own counter-based noise stream seeded from the rng); "auto":
+    # fast from AUTO_FAST_MIN_PARTICLES particles on when numba is installed, else numpy.
+    backend: Literal["auto", "numpy", "fast"] = "auto"
 
     def __post_init__(self) -> None:
         n = self.n_particles
@@ -193,6 +225,8 @@ class ParticleFilterParams:
             raise ValueError(f"scheme: unknown resampling scheme {self.scheme!r} (known: {known})")
         if self.dtype not in _DTYPES:
             raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        if self.backend not in _BACKENDS:
+            raise ValueError(f"backend must be one of {list(_BACKENDS)}, got {self.backend!r}")
         if not isinstance(self.use_updated_velocity, bool):
             raise ValueError(
                 f"use_updated_velocity must be a bool, got {self.use_updated_velocity!r}"
@@ -255,6 +289,23 @@ class ParticleFilter:
         self._dim = len(STATE_NAMES) if params.estimate_imu_bias else _NAV_DIM
         self._x = np.empty((self._dim, m), dtype=self._dtype)
         self._log_w = np.zeros(m, dtype=np.float64)
+        self._backend = _resolve_backend(params)
+        self._kernels = None
+        if self._backend == "fast":
+            from autopilot import pf_kernels
+
+            self._kernels = pf_kernels
+            # The map as the kernels read it: row-major, NaN where there is no data (a view of
+            # the map's own array when it is already contiguous).
+            self._depth_flat = np.ascontiguousarray(bathymetry.depth_m).reshape(-1)
+            rows, cols = bathymetry.shape
+            self._geometry = (rows, cols, bathymetry.east0_m, bathymetry.north0_m, bathymetry.cell_m)
+        # Fast backend only: the maximum log-weight of the last update, subtracted lazily (by the
+        # next update's kernel or before anything reads the weights) to save a pass over them.
+        self._lw_shift = 0.0
+        self._scratch: np.ndarray | None = None  # resampling buffer, allocated on first use
+        self._wbuf: np.ndarray | None = None  # exp(log-weights), fast backend
+        self._wcache: tuple[np.ndarray, float, float] | None = None  # (w, sum, sum of squares)
         self._samples_since_resample = 0
         self._ess_collapsed = False
         self._n_resamples = 0
@@ -277,6 +328,11 @@ class ParticleFilter:
         return self._params.n_particles
 
     @property
+    def backend(self) -> str:
+        """The backend in use: "numpy" (reference) or "fast" (numba kernels)."""
+        return self._backend
+
+    @property
     def particles(self) -> np.ndarray:
         """Read-only live [D, M] view of the particle states (rows EAST, NORTH, THETA, U, V, then
         BIAS_AU, BIAS_AV, BIAS_G when biases are estimated).
@@ -290,6 +346,7 @@ class ParticleFilter:
     @property
     def log_weights(self) -> np.ndarray:
         """Read-only view of the log-weights, normalised so that their maximum is 0."""
+        self._normalise_log_w()
         view = self._log_w.view()
         view.flags.writeable = False
         return view
@@ -360,12 +417,21 @@ class ParticleFilter:
             if not (math.isfinite(sa) and sa >= 0 and math.isfinite(sg) and sg >= 0):
                 raise ValueError(f"reset: bias sigmas must be finite and >= 0, got {sa!r}, {sg!r}")
             sigmas += [sa, sa, sg]
-        mean = np.array(mean_list)
         # Drawn in float64 whatever the storage dtype, so float32 and float64 filters given the
-        # same seed consume the same random numbers.
-        draws = self._rng.standard_normal((self._dim, self.n_particles))
-        self._x[...] = mean[:, None] + np.asarray(sigmas)[:, None] * draws
+        # same seed consume the same random numbers; row by row in chunks, which is the same
+        # stream as one [D, M] draw (numpy fills it in C order) without [D, M] temporaries.
+        m = self.n_particles
+        draws = np.empty(min(m, _RESET_CHUNK))
+        for row, (mean, sigma) in enumerate(zip(mean_list, sigmas)):
+            for lo in range(0, m, _RESET_CHUNK):
+                chunk = draws[: min(_RESET_CHUNK, m - lo)]
+                self._rng.standard_normal(out=chunk)
+                chunk *= sigma
+                chunk += mean
+                self._x[row, lo : lo + chunk.size] = chunk
         self._log_w.fill(0.0)
+        self._lw_shift = 0.0
+        self._wcache = None
         self._samples_since_resample = 0
         self._ess_collapsed = False
         self._n_resamples = 0
@@ -389,15 +455,10 @@ class ParticleFilter:
         with the velocity and heading from before this sample's increment (explicit Euler, the
         order of eqs. 10-11) unless ``use_updated_velocity``.
         """
-        for name, value in (
-            ("accel_u_m_s2", accel_u_m_s2),
-            ("accel_v_m_s2", accel_v_m_s2),
-            ("gyro_r_rad_s", gyro_r_rad_s),
-        ):
-            if not math.isfinite(value):
-                raise ValueError(f"predict: {name} must be finite, got {value!r}")
-        if not (math.isfinite(dt_s) and dt_s > 0):
-            raise ValueError(f"predict: dt_s must be finite and > 0, got {dt_s!r}")
+        self._check_predict_inputs(accel_u_m_s2, accel_v_m_s2, gyro_r_rad_s, dt_s)
+        if self._kernels is not None:
+            self._fast_step((accel_u_m_s2, accel_v_m_s2, gyro_r_rad_s), dt_s, None)
+            return
         p = self._params
         x = self._x
         if p.use_updated_velocity:
@@ -413,6 +474,18 @@ class ParticleFilter:
             noise = self._rng.standard_normal((2, self.n_particles))
             noise *= p.position_noise_m
             x[EAST:NORTH + 1] += noise
+
+    @staticmethod
+    def _check_predict_inputs(accel_u_m_s2: float, accel_v_m_s2: float, gyro_r_rad_s: float, dt_s: float) -> None:
+        for name, value in (
+            ("accel_u_m_s2", accel_u_m_s2),
+            ("accel_v_m_s2", accel_v_m_s2),
+            ("gyro_r_rad_s", gyro_r_rad_s),
+        ):
+            if not math.isfinite(value):
+                raise ValueError(f"predict: {name} must be finite, got {value!r}")
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"predict: dt_s must be finite and > 0, got {dt_s!r}")
 
     def _integrate_velocity(
         self, accel_u_m_s2: float, accel_v_m_s2: float, gyro_r_rad_s: float, dt_s: float
@@ -449,6 +522,9 @@ class ParticleFilter:
         """
         if not (math.isfinite(sonar_range_m) and math.isfinite(vehicle_depth_m)):
             return False
+        if self._kernels is not None:
+            self._fast_step(None, 0.0, (sonar_range_m, vehicle_depth_m))
+            return True
         p = self._params
         expected_range_m = self._map.depth_at(self._x[EAST], self._x[NORTH])
         expected_range_m -= vehicle_depth_m
@@ -463,7 +539,52 @@ class ParticleFilter:
         self._log_w -= self._log_w.max()
         return True
 
+    def _fast_step(self, readings, dt_s: float, sonar) -> None:
+        """Fast backend: predict (readings given) and/or update (sonar given) in one kernel."""
+        p = self._params
+        predict = readings is not None
+        update = sonar is not None
+        key = int(self._rng.integers(0, 2**64, dtype=np.uint64)) if predict else 0
+        sonar_m, depth_m = sonar if update else (0.0, 0.0)
+        new_max = self._kernels.fused_step(
+            self._x,
+            self._log_w,
+            key,
+            bias=self._dim > _NAV_DIM,
+            predict=predict,
+            update=update,
+            updated=p.use_updated_velocity,
+            dt=dt_s,
+            readings=readings if predict else (0.0, 0.0, 0.0),
+            sigmas=(
+                p.accel_noise_m_s2,
+                p.gyro_noise_rad_s,
+                p.position_noise_m,
+                p.accel_bias_walk_m_s2,
+                p.gyro_bias_walk_rad_s,
+            ),
+            depth=self._depth_flat,
+            geometry=self._geometry,
+            shift=self._lw_shift,
+            offset_m=depth_m,
+            sonar_m=sonar_m,
+            half_inv_var=0.5 / (p.sonar_sigma_m * p.sonar_sigma_m),
+            floor=p.log_likelihood_floor,
+        )
+        if update:
+            self._lw_shift = new_max
+            self._wcache = None
+
+    def _normalise_log_w(self) -> None:
+        """Apply a pending shift (fast backend) so that the maximum log-weight is 0."""
+        if self._lw_shift != 0.0:
+            self._log_w -= self._lw_shift
+            self._lw_shift = 0.0
+
     def effective_sample_size(self) -> float:
+        if self._kernels is not None:
+            _, s1, s2 = self._fast_weights()
+            return s1 * s1 / s2
         return effective_sample_size(self._log_w)
 
     def maybe_resample(self) -> bool:
@@ -484,20 +605,54 @@ class ParticleFilter:
         self._ess_collapsed = ess < p.min_ess_fraction * m
         if self._ess_collapsed:
             logger.debug("ESS collapsed to %.1f of %d particles at resampling", ess, m)
-        weights = np.exp(self._log_w - self._log_w.max())
-        weights /= weights.sum()
-        indices = self._resample(weights, self._rng, m)
-        self._x[...] = self._x[:, indices]
-        self._log_w.fill(0.0)
-        # Re-centre headings on their circular mean: bounded magnitudes (float32 precision) and
-        # one branch of the angle for every particle.
-        theta = self._x[THETA]
-        mean_theta = math.atan2(float(np.sin(theta).mean()), float(np.cos(theta).mean()))
-        theta[...] = mean_theta + _wrap_angle(theta - mean_theta)
+        if self._kernels is not None:
+            self._fast_resample()
+        else:
+            weights = np.exp(self._log_w - self._log_w.max())
+            weights /= weights.sum()
+            indices = self._resample(weights, self._rng, m)
+            self._x[...] = self._x[:, indices]
+            self._log_w.fill(0.0)
+            # Re-centre headings on their circular mean: bounded magnitudes (float32 precision)
+            # and one branch of the angle for every particle.
+            theta = self._x[THETA]
+            mean_theta = math.atan2(float(np.sin(theta).mean()), float(np.cos(theta).mean()))
+            theta[...] = mean_theta + _wrap_angle(theta - mean_theta)
         if p.roughening_k > 0:
             self._roughen()
         self._samples_since_resample = 0
         self._n_resamples += 1
+
+    def _fast_weights(self) -> tuple[np.ndarray, float, float]:
+        """(w, sum w, sum w^2) with w = exp(log_w - max), unnormalised (fast backend).
+
+        Cached until the weights change, so an ESS test and the resampling or estimate that
+        follows it in the same step share one pass.
+        """
+        if self._wcache is None:
+            if self._wbuf is None:
+                self._wbuf = np.empty(self.n_particles)
+            s1, s2 = self._kernels.weights(self._log_w, self._lw_shift, self._wbuf)
+            self._wcache = (self._wbuf, s1, s2)
+        return self._wcache
+
+    def _fast_resample(self) -> None:
+        """The reference resampling with counts instead of an index array (same ancestors)."""
+        m = self.n_particles
+        weights, total, _ = self._fast_weights()
+        if self._params.scheme == "systematic":
+            # resampling.systematic's single uniform, then its counts in one pass.
+            upper = self._kernels.systematic_upper(weights, self._rng.random(), m)
+        else:
+            indices = self._resample(weights / total, self._rng, m)
+            upper = np.cumsum(np.bincount(indices, minlength=m))
+        if self._scratch is None:
+            self._scratch = np.empty_like(self._x)
+            self._ancestors = np.empty(m, np.int32)
+        self._kernels.resample_inplace(self._x, self._scratch, upper, self._ancestors)
+        self._log_w.fill(0.0)
+        self._lw_shift = 0.0
+        self._wcache = None
 
     def _roughen(self) -> None:
         """Gordon et al. (1993) roughening: sigma_j = K * E_j * M^(-1/d) for each state j."""
@@ -515,16 +670,21 @@ class ParticleFilter:
         the sonar range taken there. A GPS fix in the sample is not used here: the caller
         re-initialises with :meth:`reset` (it owns the map's georeference and the policy).
         """
-        self.predict(sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s, dt_s)
-        self.update(sample.sonar_range_m, sample.depth_m)
+        if self._kernels is not None and math.isfinite(sample.sonar_range_m) and math.isfinite(sample.depth_m):
+            self._check_predict_inputs(sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s, dt_s)
+            readings = (sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s)
+            self._fast_step(readings, dt_s, (sample.sonar_range_m, sample.depth_m))  # one pass
+        else:
+            self.predict(sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s, dt_s)
+            self.update(sample.sonar_range_m, sample.depth_m)
         self._samples_since_resample += 1
         return self.maybe_resample()
 
     # --- belief -----------------------------------------------------------------------------
     def estimate(self) -> NavEstimate:
         """Weighted mean and spread of the particles (eq. 2 with the current weights)."""
-        p = self._params
-        m = self.n_particles
+        if self._kernels is not None:
+            return self._fast_estimate()
         w = np.exp(self._log_w - self._log_w.max())
         w /= w.sum()
         x = self._x.astype(np.float64, copy=False)
@@ -543,12 +703,46 @@ class ParticleFilter:
         var_e = float(wde @ de)
         cov_en = float(wde @ dn)
         var_n = float((w * dn) @ dn)
+        ess = float(1.0 / (w @ w))
+        biases = {}
+        if self._dim > _NAV_DIM:
+            biases = dict(
+                accel_bias_u_m_s2=float(w @ x[BIAS_AU]),
+                accel_bias_v_m_s2=float(w @ x[BIAS_AV]),
+                gyro_bias_rad_s=float(w @ x[BIAS_G]),
+            )
+        return self._make_estimate(east, north, theta, u, v, var_e, cov_en, var_n, theta_sigma, ess, biases)
+
+    def _fast_estimate(self) -> NavEstimate:
+        """estimate() in two fused passes (weighted sums, then central moments)."""
+        w, _, _ = self._fast_weights()
+        sums, central = self._kernels.estimate_moments(self._x, w)
+        d = self._dim
+        total = sums[0]
+        mean = sums[2 : 2 + d] / total
+        theta = math.atan2(float(sums[2 + d]), float(sums[3 + d]))
+        var_e, cov_en, var_n, dtheta2 = central(float(mean[EAST]), float(mean[NORTH]), theta) / total
+        ess = float(total * total / sums[1])
+        biases = {}
+        if d > _NAV_DIM:
+            biases = dict(
+                accel_bias_u_m_s2=float(mean[BIAS_AU]),
+                accel_bias_v_m_s2=float(mean[BIAS_AV]),
+                gyro_bias_rad_s=float(mean[BIAS_G]),
+            )
+        return self._make_estimate(
+            float(mean[EAST]), float(mean[NORTH]), theta, float(mean[U]), float(mean[V]),
+            float(var_e), float(cov_en), float(var_n), math.sqrt(max(float(dtheta2), 0.0)), ess, biases,
+        )
+
+    def _make_estimate(self, east, north, theta, u, v, var_e, cov_en, var_n, theta_sigma, ess, biases) -> NavEstimate:
+        p = self._params
+        m = self.n_particles
         cov = np.array([[var_e, cov_en], [cov_en, var_n]])
         cov.setflags(write=False)
         half_trace = 0.5 * (var_e + var_n)
         lam_max = half_trace + math.hypot(0.5 * (var_e - var_n), cov_en)
         spread = 2.0 * math.sqrt(max(lam_max, 0.0))
-        ess = float(1.0 / (w @ w))
         localised = spread <= p.not_localised_spread_m and not self._ess_collapsed
         if localised != self._was_localised:
             logger.debug(
@@ -558,13 +752,6 @@ class ParticleFilter:
                 ess,
             )
             self._was_localised = localised
-        biases = {}
-        if self._dim > _NAV_DIM:
-            biases = dict(
-                accel_bias_u_m_s2=float(w @ x[BIAS_AU]),
-                accel_bias_v_m_s2=float(w @ x[BIAS_AV]),
-                gyro_bias_rad_s=float(w @ x[BIAS_G]),
-            )
         return NavEstimate(
             **biases,
             east_m=east,

@@ -50,9 +50,11 @@ Interpretation notes:
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
 from collections import deque
+from dataclasses import replace
 from dataclasses import dataclass
 from typing import Literal
 
@@ -63,6 +65,13 @@ from scipy.sparse.csgraph import dijkstra
 from mission.bathymetry import BathymetryMap
 
 logger = logging.getLogger(__name__)
+
+# solver="auto" uses the numba sweep solver (autopilot.mdp_solvers) for gamma < 1 on any grid, and
+# for gamma = 1 from this many cells on (below it scipy's Dijkstra is as fast and a process that
+# plans only on small maps never imports numba). Without numba: Dijkstra for gamma = 1, value
+# iteration otherwise.
+AUTO_SWEEP_MIN_CELLS = 200_000
+_SOLVERS = ("auto", "sweep", "dijkstra", "value_iteration")
 
 # The 8 moves of eq. 8 as (d_row, d_col) = (d_north, d_east), in the paper's order
 # N, S, W, E, NW, NE, SE, SW; ties in the policy are broken in this order.
@@ -98,6 +107,11 @@ class PlannerParams:
     clearance_m: float = 2.0  # seafloor must be at least vehicle depth + clearance
     allow_corner_cutting: bool = False
     simplify_tolerance_cells: float = 1.0  # Douglas–Peucker tolerance of the aware route
+    # How eq. 7 is solved; every choice gives the same fixed point (to the tolerance):
+    # "sweep": exact fast sweeping + policy iteration (autopilot.mdp_solvers, numba), any gamma;
+    # "dijkstra": exact, gamma = 1 only; "value_iteration": the paper's synchronous sweeps;
+    # "auto": see AUTO_SWEEP_MIN_CELLS.
+    solver: Literal["auto", "sweep", "dijkstra", "value_iteration"] = "auto"
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ValueError:
@@ -129,6 +143,10 @@ class PlannerParams:
             raise bad("allow_corner_cutting", "a bool")
         if not real("simplify_tolerance_cells") >= 0.0:  # also rejects NaN; inf = line of sight
             raise bad("simplify_tolerance_cells", ">= 0")
+        if self.solver not in _SOLVERS:
+            raise bad("solver", f"one of {list(_SOLVERS)}")
+        if self.solver == "dijkstra" and self.gamma != 1.0:
+            raise bad("solver", "'dijkstra' only with gamma = 1 (or another solver)")
 
 
 @dataclass(frozen=True, eq=False)  # eq on arrays would be ambiguous
@@ -285,11 +303,53 @@ def shortest_path_values(
     return values
 
 
+def _numba_available() -> bool:
+    return importlib.util.find_spec("numba") is not None
+
+
+def resolve_solver(params: PlannerParams, shape: tuple[int, int]) -> str:
+    """The solver that solve_values uses for these parameters on a grid of this shape."""
+    if params.solver != "auto":
+        return params.solver
+    if _numba_available() and (params.gamma < 1.0 or shape[0] * shape[1] >= AUTO_SWEEP_MIN_CELLS):
+        return "sweep"
+    return "dijkstra" if params.gamma == 1.0 else "value_iteration"
+
+
+def sweep_values(
+    payoff: np.ndarray, traversable: np.ndarray, goal_rc: tuple[int, int], params: PlannerParams
+) -> np.ndarray:
+    """Exact V of eq. 7 for any γ by fast sweeping + policy iteration (:mod:`autopilot.mdp_solvers`).
+
+    With γ = 1 the moves must cost ||δ|| − R(s) > 0, as for :func:`shortest_path_values`.
+    """
+    payoff, trav, goal = _check_problem(payoff, traversable, goal_rc)
+    if params.gamma == 1.0:
+        off_goal = trav.copy()
+        off_goal[goal] = False
+        if off_goal.any() and not payoff[off_goal].max() < 1.0:
+            return shortest_path_values(payoff, traversable, goal_rc, params)  # raises its error
+    from autopilot import mdp_solvers
+
+    try:
+        values, sweeps, iterations = mdp_solvers.solve(
+            payoff, trav, goal, gamma=params.gamma, lambda_goal=params.lambda_goal,
+            allow_corner_cutting=params.allow_corner_cutting, max_sweeps=params.max_sweeps,
+        )
+    except RuntimeError as exc:
+        raise PlanningError(f"{exc} (gamma {params.gamma:g})") from None
+    logger.debug("sweep solver: %d sweeps, %d policy iterations", sweeps, iterations)
+    return values
+
+
 def solve_values(
     payoff: np.ndarray, traversable: np.ndarray, goal_rc: tuple[int, int], params: PlannerParams
 ) -> np.ndarray:
-    """V of eq. 7: Dijkstra when γ = 1 (exact, fast), value iteration otherwise."""
-    if params.gamma == 1.0:
+    """V of eq. 7 by ``params.solver`` (see :func:`resolve_solver`); all are exact to the tolerance."""
+    solver = resolve_solver(params, np.shape(traversable))
+    if solver == "sweep":
+        return sweep_values(payoff, traversable, goal_rc, params)
+    if solver == "dijkstra":
         return shortest_path_values(payoff, traversable, goal_rc, params)
     return value_iteration(payoff, traversable, goal_rc, params).values
 
@@ -403,6 +463,25 @@ def greedy_route(
         visited.add(cell)
         route.append(cell)
     return np.array(route, dtype=np.int64).reshape(-1, 2)
+
+
+def _greedy_route_numba(values, payoff, traversable, start, goal, allow_corner_cutting) -> np.ndarray:
+    """greedy_route compiled (same moves, same tie rule, same errors); for large grids."""
+    from autopilot import mdp_solvers
+
+    mask = mdp_solvers.legal_move_masks(np.ascontiguousarray(traversable), goal[0], goal[1], bool(allow_corner_cutting))
+    cells, status = mdp_solvers.greedy_route_cells(
+        np.ascontiguousarray(values, dtype=np.float64), np.ascontiguousarray(payoff, dtype=np.float64),
+        mask, start[0], start[1], goal[0], goal[1], _TIE_REL,
+    )
+    if status == 1:
+        raise PlanningError(f"hill climbing stuck at cell {tuple(int(v) for v in cells[-1])}: no move leads towards the goal {goal}")
+    if status == 2:
+        raise PlanningError(
+            f"hill climbing from cell {start} cycles at cell {tuple(int(v) for v in cells[-1])} after {len(cells) - 1} moves "
+            f"without reaching the goal {goal}: with gamma < 1 a far goal is worth less than circling (use gamma = 1)"
+        )
+    return cells
 
 
 # --- route collapse -----------------------------------------------------------------------------
@@ -532,16 +611,20 @@ def _plan(
         # Terrain ignored: cost ||δ|| per move, solved exactly so the route is a shortest path.
         payoff = np.zeros(bathymetry.shape)
         payoff[goal] = params.lambda_goal
-        values = shortest_path_values(payoff, traversable, goal, params)
+        shortest = replace(params, gamma=1.0, solver="auto" if params.solver == "value_iteration" else params.solver)
+        values = solve_values(payoff, traversable, goal, shortest)
         tolerance_cells = math.inf
     if not np.isfinite(values[start]):
         raise PlanningError(
             f"no route from {_fmt_en(start_en)} to {_fmt_en(goal_en)}: goal unreachable at vehicle depth "
             f"{vehicle_depth_m:.1f} m + clearance {params.clearance_m:.1f} m"
         )
-    cells = greedy_route(
-        values, payoff, traversable, start, goal, allow_corner_cutting=params.allow_corner_cutting
-    )
+    if _numba_available() and traversable.size >= AUTO_SWEEP_MIN_CELLS:
+        cells = _greedy_route_numba(values, payoff, traversable, start, goal, params.allow_corner_cutting)
+    else:
+        cells = greedy_route(
+            values, payoff, traversable, start, goal, allow_corner_cutting=params.allow_corner_cutting
+        )
     kept_rc = cells[simplify_route(cells, traversable, tolerance_cells=tolerance_cells)].astype(np.float64)
 
     # Actual endpoints replace the snapped cell centres when the line to the next waypoint is
