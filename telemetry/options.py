@@ -38,6 +38,7 @@ __all__ = [
     "build_config",
     "describe_config",
     "clean_zenoh_error",
+    "child_arguments",
 ]
 
 Mode = Literal["peer", "client", "router"]
@@ -48,9 +49,12 @@ IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 LOCAL_PROTOCOLS = ("unixsock-stream",)
 _ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z][a-z0-9-]*)/(?P<addr>[^#?]*)(?P<rest>[#?].*)?$")
 _HOSTPORT_RE = re.compile(r"^(?:\[(?P<v6>[0-9A-Fa-f:.%a-zA-Z]+)\]|(?P<host>[^:\[\]/]+)):(?P<port>[0-9]{1,5})$")
-_HOSTNAME_RE = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+_LABEL = r"[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+_HOSTNAME_RE = re.compile(rf"^(?=.{{1,253}}$){_LABEL}(?:\.{_LABEL})*$")
 # zenoh's messages end with the Rust source location: noise for an operator.
 _RUST_LOCATION_RE = re.compile(r"\s*at /\S+\.rs:\d+\.?")
+_PARSE_POSITION_RE = re.compile(r"-->\s*(\d+):(\d+)")
+_PARSE_EXPECTED_RE = re.compile(r"^\s*=\s*(.+)$", flags=re.M)
 
 
 class TelemetryError(RuntimeError):
@@ -62,8 +66,13 @@ class TelemetryConfigError(TelemetryError, ValueError):
 
 
 def clean_zenoh_error(exc: BaseException) -> str:
-    """zenoh's error text without the Rust source locations, on one line."""
+    """zenoh's error text on one line, without the Rust source locations; a JSON5 syntax error
+    (a multi-line caret diagram) becomes ``line L, column C: what was expected``."""
     text = _RUST_LOCATION_RE.sub("", str(exc))
+    where = _PARSE_POSITION_RE.search(text)
+    what = _PARSE_EXPECTED_RE.search(text)
+    if where and what:
+        return f"line {where[1]}, column {where[2]}: {what[1].strip()}"
     return " ".join(text.split())
 
 
@@ -346,3 +355,49 @@ def describe_config(conf: zenoh.Config) -> str:
         f"gossip {'on' if _get(conf, 'scouting/gossip/enabled') else 'off'}"
     )
 
+
+
+def child_arguments(options: ZenohOptions) -> tuple[list[str], list[str]]:
+    """For a launcher (``lauv-sitl``) that starts both processes: (autopilot args, simulator args).
+
+    The launcher takes the same options as the autopilot (``add_zenoh_arguments`` with the
+    autopilot's ``default_listen``): the autopilot gets the listen and connect endpoints; the
+    simulator connects to where the autopilot listens (wildcard addresses replaced by loopback)
+    plus the same connect endpoints, and listens nowhere. ``--no-zenoh`` goes to both.
+    """
+    if not options.enabled:
+        return ["--no-zenoh"], ["--no-zenoh"]
+    common: list[str] = []
+    if options.mode is not None:
+        common += ["--zenoh-mode", options.mode]
+    if options.config_file is not None:
+        common += ["--zenoh-config", str(options.config_file)]
+    if options.optional:
+        common.append("--zenoh-optional")
+    if options.allow_remote:
+        common.append("--allow-remote")
+    listen = list(options.listen if options.listen is not None else options.default_listen)
+    if options.mode == "client":
+        listen = []
+    connect = list(options.connect if options.connect is not None else options.default_connect)
+    autopilot = list(common)
+    for ep in listen or ["none"]:
+        autopilot += ["--zenoh-listen", ep]
+    for ep in connect or ["none"]:
+        autopilot += ["--zenoh-connect", ep]
+    sim_connect = [_reachable(ep) for ep in listen] + [ep for ep in connect if ep not in listen]
+    sim = list(common)
+    for ep in sim_connect or ["none"]:
+        sim += ["--zenoh-connect", ep]
+    sim += ["--zenoh-listen", "none"]
+    return autopilot, sim
+
+
+def _reachable(endpoint: str) -> str:
+    """A listen endpoint as another local process connects to it (0.0.0.0 / [::] -> loopback)."""
+    ep = parse_endpoint(endpoint, listen=True, allow_remote=True)
+    if ep.host == "0.0.0.0":
+        return endpoint.replace("0.0.0.0", "127.0.0.1", 1)
+    if ep.host == "::":
+        return endpoint.replace("[::]", "[::1]", 1)
+    return endpoint

@@ -269,11 +269,16 @@ class SetpointV1(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class MissionStateV1(Message):
-    """Mode, arming and progress. ``mission_id`` is opaque (None until missions exist)."""
+    """Mode, arming and progress, and the mission (items) being flown.
+
+    ``current_item`` / ``item_count`` / ``mission_state`` / ``opaque_id`` are MAVLink's
+    MISSION_CURRENT seq / total / mission_state / mission_id: ``opaque_id`` is the uint32 that
+    identifies the mission plan's content (MISSION_ACK.opaque_id), None without a mission."""
 
     SCHEMA: ClassVar[str] = "lauv.MissionState.v1"
     CHANGE_FIELDS: ClassVar[tuple[str, ...]] = (
-        "state", "mode", "armed", "current_item", "item_count", "mission_id", "goal_east_m", "goal_north_m",
+        "state", "mode", "armed", "current_item", "item_count", "mission_state", "opaque_id", "goal_east_m",
+        "goal_north_m",
     )
 
     time_s: float
@@ -282,7 +287,8 @@ class MissionStateV1(Message):
     armed: bool
     current_item: int  # -1: no mission item
     item_count: int
-    mission_id: str | None
+    mission_state: str  # none, not_started, active, paused, complete (MAVLink MISSION_STATE)
+    opaque_id: int | None
     goal_east_m: float | None
     goal_north_m: float | None
     goal_depth_m: float | None
@@ -478,7 +484,9 @@ class ParticleCloudV1:
     @classmethod
     def from_bytes(cls, payload: bytes) -> ParticleCloudV1:
         if len(payload) < PARTICLE_HEADER.size:
-            raise SchemaError(f"{cls.SCHEMA}: {len(payload)} bytes, shorter than the {PARTICLE_HEADER.size}-byte header")
+            raise SchemaError(
+                f"{cls.SCHEMA}: {len(payload)} bytes, shorter than the {PARTICLE_HEADER.size}-byte header"
+            )
         magic, count, time_s, total, _reserved = PARTICLE_HEADER.unpack_from(payload)
         if magic != PARTICLE_MAGIC:
             raise SchemaError(f"{cls.SCHEMA}: bad magic {magic!r} (expected {PARTICLE_MAGIC!r})")

@@ -1,0 +1,144 @@
+# The simulated LAUV, its autopilot and a Zenoh router (docker/README.md).
+#
+#   docker compose -f docker/compose.yaml up --build
+#   lauv-monitor --zenoh-connect tcp/127.0.0.1:7447          # on the host, through the router
+#   QGroundControl: UDP link to 127.0.0.1:14551 (docker/README.md)
+#
+# This is the one place where non-loopback addresses are intended: containers reach each other
+# over the bridge network below, so every command that uses one says --allow-remote. Host ports
+# are published on the host's loopback only; remove "127.0.0.1:" to expose them to a network.
+# The LAUV services use fixed addresses because lauv-autopilot --sim takes an IP literal.
+name: lauv
+
+x-lauv: &lauv
+  image: lauv-terrain-nav:latest
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  init: true
+  restart: unless-stopped
+  stop_grace_period: 10s
+
+services:
+  zenoh:
+    # The router of the Zenoh release the Python package is built on (eclipse-zenoh 1.10).
+    image: ${ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
+    init: true
+    restart: unless-stopped
+    # The image's entry point runs zenohd with these arguments.
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    environment:
+      RUST_LOG: "info"
+    ports:
+      - "127.0.0.1:7447:7447/tcp"
+    networks:
+      lauv:
+        ipv4_address: 172.30.57.2
+
+  sim:
+    <<: *lauv
+    command:
+      - lauv-sim
+      - --listen
+      - udp://172.30.57.10:14560
+      - --allow-remote
+      - --map
+      - toy
+      - --sysid
+      - "1"
+      - --speedup
+      - "1"  # lockstep, paced at real time (a ground station is watching)
+      - --zenoh-mode
+      - peer  # a peer keeps retrying in the background while the router starts
+      - --zenoh-connect
+      - tcp/172.30.57.2:7447
+      - --zenoh-listen
+      - tcp/127.0.0.1:7447  # the container's own loopback: for the healthcheck
+    healthcheck:
+      test: ["CMD", "python", "-m", "telemetry.healthcheck", "--role", "sim", "--sysid", "1", "--max-age", "0",
+             "--zenoh-connect", "tcp/127.0.0.1:7447"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+      start_period: 30s
+      start_interval: 1s
+    depends_on:
+      zenoh:
+        condition: service_started
+    networks:
+      lauv:
+        ipv4_address: 172.30.57.10
+
+  autopilot:
+    <<: *lauv
+    command:
+      - lauv-autopilot
+      - --sim
+      - udp://172.30.57.10:14560
+      - --gcs
+      - udpin://0.0.0.0:14551
+      - --allow-remote
+      - --map
+      - toy
+      - --sysid
+      - "1"
+      - --state-dir
+      - /var/lib/lauv/lauv-autopilot
+      - --zenoh-mode
+      - peer
+      - --zenoh-connect
+      - tcp/172.30.57.2:7447
+      - --zenoh-listen
+      - tcp/127.0.0.1:7447
+    healthcheck:
+      test: ["CMD", "python", "-m", "telemetry.healthcheck", "--role", "autopilot", "--sysid", "1",
+             "--max-age", "30", "--zenoh-connect", "tcp/127.0.0.1:7447"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+      start_period: 60s
+      start_interval: 2s
+    ports:
+      - "127.0.0.1:14551:14551/udp"  # ground station (QGroundControl, MAVProxy)
+    volumes:
+      - lauv-state:/var/lib/lauv  # params.json and the tlogs survive the container
+    depends_on:
+      sim:
+        condition: service_healthy
+      zenoh:
+        condition: service_started
+    networks:
+      lauv:
+        ipv4_address: 172.30.57.11
+
+  monitor:
+    # Optional: docker compose -f docker/compose.yaml --profile monitor up
+    <<: *lauv
+    profiles: ["monitor"]
+    command:
+      - lauv-monitor
+      - --zenoh-connect
+      - tcp/172.30.57.2:7447
+      - --allow-remote
+      - --plot
+      - /var/lib/lauv/monitor.png
+    volumes:
+      - lauv-state:/var/lib/lauv
+    healthcheck:
+      disable: true
+    depends_on:
+      zenoh:
+        condition: service_started
+    networks:
+      lauv:
+        ipv4_address: 172.30.57.20
+
+networks:
+  lauv:
+    driver: bridge
+    ipam:
+      config:
+        - subnet: 172.30.57.0/24
+
+volumes:
+  lauv-state:
