@@ -31,6 +31,16 @@ from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig
 from sim_vehicle.sensors import ImuNoise, SonarParams
 from sim_vehicle.server import BoundServer, Mode, ServerConfig, is_loopback_host, serve
 
+from telemetry.options import (
+    DEFAULT_ENDPOINT,
+    TelemetryConfigError,
+    ZenohOptions,
+    add_zenoh_arguments,
+    build_config,
+    options_from_args,
+)
+from telemetry.publisher import TelemetryConnectError, TelemetryPublisher
+
 log = logging.getLogger("sim_vehicle")
 
 DEFAULT_START_EN_M: dict[str, tuple[float, float]] = {"toy": TOY_START_EN_M, "salish-sea": SALISH_START_EN_M}
@@ -58,6 +68,7 @@ class CliConfig:
     seed: int
     sysid: int
     include_truth: bool
+    zenoh: ZenohOptions
     sonar: SonarParams
     imu: ImuNoise
     current_east_m_s: float
@@ -181,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="do not send HIL_STATE_QUATERNION (ground truth)")
     p.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"], help="stderr log level (default INFO)")
+    # Ground truth also goes to lauv/<id>/sim/truth; by default the simulator connects to the
+    # autopilot's loopback listener (docs/telemetry.md).
+    add_zenoh_arguments(p, default_connect=(DEFAULT_ENDPOINT,))
     return p
 
 
@@ -214,7 +228,14 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         )
     except ValueError as exc:
         parser.error(f"argument --listen/--speedup: {exc}")
+    try:
+        zenoh_options = options_from_args(a)
+        if zenoh_options.enabled:
+            build_config(zenoh_options)  # reads and checks a config file now: one clear error
+    except TelemetryConfigError as exc:
+        parser.error(str(exc))
     return CliConfig(
+        zenoh=zenoh_options,
         map_spec=a.map,
         start_east_m=a.start_east,
         start_north_m=a.start_north,
@@ -271,7 +292,7 @@ def sim_config(cli: CliConfig, bathymetry: BathymetryMap) -> SimConfig:
     )
 
 
-def main(sim: SimConfig, server: ServerConfig) -> int:
+def main(sim: SimConfig, server: ServerConfig, telemetry: TelemetryPublisher | None = None) -> int:
     """Run the simulator until SIGINT/SIGTERM; returns the exit status."""
     machine = LockstepMachine(FrameSimulator(sim))
     map_name = sim.bathymetry.name
@@ -291,7 +312,7 @@ def main(sim: SimConfig, server: ServerConfig) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        await serve(machine, server, sysid=sim.sysid, on_ready=ready, stop=stop)
+        await serve(machine, server, sysid=sim.sysid, on_ready=ready, stop=stop, telemetry=telemetry)
 
     asyncio.run(run())
     return 0
@@ -313,10 +334,17 @@ def cli(argv: Sequence[str] | None = None) -> None:
     except ValueError as exc:
         parser.error(str(exc))
     try:
-        status = main(sim, config.server)
+        telemetry = TelemetryPublisher.open(config.zenoh, system_id=sim.sysid, role="sim")
+    except TelemetryConnectError as exc:
+        log.error("%s", exc)
+        sys.exit(1)
+    try:
+        status = main(sim, config.server, telemetry)
     except OSError as exc:  # e.g. the port is taken
         log.error("cannot serve on %s:%d: %s", config.server.host, config.server.port, exc)
         status = 1
+    finally:
+        telemetry.close()
     sys.exit(status)
 
 

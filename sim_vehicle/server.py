@@ -31,6 +31,10 @@ from dataclasses import dataclass
 from sim_vehicle import hil_codec
 from sim_vehicle.lockstep import LockstepEvent, LockstepMachine
 
+from telemetry import adapters
+from telemetry.keys import TRUTH
+from telemetry.publisher import TelemetryPublisher
+
 log = logging.getLogger(__name__)
 
 Address = tuple  # (host, port) or (host, port, flowinfo, scope_id)
@@ -112,8 +116,11 @@ def _format_addr(addr: Address) -> str:
 class SimProtocol(asyncio.DatagramProtocol):
     """Datagrams in, lockstep machine, datagrams out (module docstring)."""
 
-    def __init__(self, machine: LockstepMachine, config: ServerConfig, sysid: int) -> None:
+    def __init__(
+        self, machine: LockstepMachine, config: ServerConfig, sysid: int, telemetry: TelemetryPublisher | None = None
+    ) -> None:
         self._machine = machine
+        self._telemetry = telemetry or TelemetryPublisher.disabled(system_id=sysid, role="sim")
         self._config = config
         self._sysid = sysid
         self._parser = hil_codec.new_parser()
@@ -188,10 +195,20 @@ class SimProtocol(asyncio.DatagramProtocol):
             self._machine.latch(cmd, counter)
             return
         reply = self._machine.on_command(cmd, counter)
+        self._publish_truth()
         if reply.event is LockstepEvent.RESET:
             log.info("frame counter went back to %d: autopilot restarted, simulation reset to t=0", counter)
             self._last_slot_s = -math.inf
         self._reply(reply.datagram, addr, retransmission=reply.event is LockstepEvent.RETRANSMITTED)
+
+    def _publish_truth(self) -> None:
+        """Ground truth to lauv/<id>/sim/truth when due (queued; never blocks the step)."""
+        tm = self._telemetry
+        if tm.enabled and tm.due(TRUTH):
+            cfg = self._machine.simulator.config
+            tm.publish(TRUTH, adapters.truth_message_from_state(
+                self._machine.simulator.state, time_s=self._machine.time_usec / 1e6, georef=cfg.bathymetry,
+                current_east_m_s=cfg.current_east_m_s, current_north_m_s=cfg.current_north_m_s))
 
     def _reply(self, datagram: bytes | None, addr: Address, *, retransmission: bool) -> None:
         if datagram is None or self._transport is None:
@@ -242,6 +259,7 @@ class SimProtocol(asyncio.DatagramProtocol):
                 self._ratelog(logging.WARNING, "behind", "free-running %.3f s behind schedule; skipping", -delay)
                 anchor = loop.time() - n * period_s
             datagram = self._machine.tick()
+            self._publish_truth()
             if self.peer is not None:
                 self._send(datagram, self.peer)
 
@@ -266,11 +284,12 @@ async def serve(
     sysid: int,
     on_ready: Callable[[BoundServer], None],
     stop: asyncio.Event,
+    telemetry: TelemetryPublisher | None = None,
 ) -> None:
     """Bind, call ``on_ready``, serve until ``stop`` is set, then close the socket."""
     loop = asyncio.get_running_loop()
     transport, protocol = await loop.create_datagram_endpoint(
-        lambda: SimProtocol(machine, config, sysid), local_addr=(config.bind_host, config.port)
+        lambda: SimProtocol(machine, config, sysid, telemetry), local_addr=(config.bind_host, config.port)
     )
     tasks: list[asyncio.Task] = []
     try:
