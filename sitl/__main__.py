@@ -2,7 +2,8 @@
 
 With no arguments it flies the toy map from the simulator's start (15, 15) to the paper's goal
 (60, 25) and writes ``out/sitl/results.json`` (the ``lauv-reproduce`` fields plus the real-time
-factor) and ``out/sitl/run_sitl-toy.png``.
+factor) and ``out/sitl/run_sitl-toy.png``. ``--mission FILE`` (a QGroundControl .plan or QGC WPL
+file, e.g. ``examples/toy-mission.plan``) uploads that mission and flies it in AUTO instead.
 """
 
 from __future__ import annotations
@@ -59,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-north", type=_finite, metavar="M", help="goal north in the map frame")
     p.add_argument("--goal-lat", type=_finite, metavar="DEG", help="goal latitude (instead of east/north)")
     p.add_argument("--goal-lon", type=_finite, metavar="DEG", help="goal longitude")
+    p.add_argument("--mission", type=Path, metavar="FILE",
+                   help="fly this mission (.plan or QGC WPL, e.g. examples/toy-mission.plan) in AUTO instead of a goal")
     p.add_argument("--dt", type=_finite, default=None, metavar="S",
                    help=f"simulator sample time (default per map: {DEFAULT_DT_S}, else 0.1)")
     p.add_argument("--speedup", type=_non_negative, default=0.0, metavar="X",
@@ -82,7 +85,7 @@ def summarise(name: str, map_name: str, flight: FlightLog, result, *, seed: int,
               dt_s: float, particles: int) -> dict:
     goal = flight.goal_en_m
     closest = min((math.dist(tuple(p), goal) for p in result.truth_en_m), default=math.nan)
-    return {
+    row = {
         "scenario": name,
         "map": map_name,
         "planner": flight.planner,
@@ -110,6 +113,16 @@ def summarise(name: str, map_name: str, flight: FlightLog, result, *, seed: int,
             "acceptance_radius_m": flight.acceptance_radius_m,
         },
     }
+    if flight.mission_file is not None:
+        row["mission"] = {
+            "file": str(flight.mission_file),
+            "items": flight.mission_items,
+            "opaque_id": flight.mission_id,
+            "items_reached": list(flight.items_reached),
+            "all_items_reached": float(sorted(flight.items_reached) == list(range(flight.mission_items))),
+            "complete": float(flight.mission_complete),
+        }
+    return row
 
 
 def interactive(args: argparse.Namespace) -> int:
@@ -170,6 +183,12 @@ def run(args: argparse.Namespace) -> int:
             print("lauv-sitl: give both --goal-lat and --goal-lon (and no east/north)", file=sys.stderr)
             return 2
         goal_ll = (args.goal_lat, args.goal_lon)
+    if args.mission is not None and (goal_en is not None or goal_ll is not None):
+        print("lauv-sitl: give --mission or a goal, not both", file=sys.stderr)
+        return 2
+    if args.mission is not None and not args.mission.is_file():
+        print(f"lauv-sitl: --mission: {args.mission}: no such file", file=sys.stderr)
+        return 2
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     work = temporary_work_dir(out, args.keep_logs)
@@ -177,6 +196,7 @@ def run(args: argparse.Namespace) -> int:
     config = FlightConfig(
         map_spec=args.map, seed=args.seed, particles=args.particles, goal_en_m=goal_en, goal_latlon_deg=goal_ll,
         dt_s=dt, speedup=args.speedup, time_limit_s=args.time_limit, work_dir=work, progress=not args.no_progress,
+        mission_file=args.mission,
     )
     t0 = time.monotonic()
     try:
@@ -189,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     result = evaluate(traj, bathy, start_s=flight.goal_time_s or 0.0, until_s=flight.arrival_time_s)
     goal_radius = DEFAULT_GOAL_RADIUS_M.get(key, 3.0 * bathy.cell_m)
-    name = f"sitl-{bathy.name}"
+    name = f"sitl-{bathy.name}" + ("-mission" if args.mission is not None else "")
     row = summarise(name, bathy.name, flight, result, seed=args.seed, goal_radius_m=goal_radius, dt_s=dt,
                     particles=args.particles)
     write_results(out, [row])
@@ -212,6 +232,10 @@ def run(args: argparse.Namespace) -> int:
         f"path {row['path_length_m']:.1f} m, reached goal: {'yes' if row['reached_goal'] else 'no'} "
         f"(closest {row['closest_to_goal_m']:.2f} m)"
     )
+    if flight.mission_file is not None:
+        print(f"mission {flight.mission_file}: {len(flight.items_reached)}/{flight.mission_items} items reached "
+              f"({', '.join(map(str, flight.items_reached)) or 'none'}), "
+              f"{'COMPLETE' if flight.mission_complete else 'not complete'} (opaque_id 0x{flight.mission_id:08x})")
     print(
         f"{flight.flight_sim_s:.1f} s simulated in {flight.flight_wall_s:.2f} s wall: "
         f"real-time factor {flight.real_time_factor:.1f}x; total {time.monotonic() - t0:.1f} s; results in {out}"

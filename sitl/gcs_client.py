@@ -3,7 +3,9 @@
 It talks to the autopilot's ``udpin`` port from an OS-chosen loopback port, sends a GCS
 HEARTBEAT every second while it is polling, keeps the latest message of every type and every
 STATUSTEXT, and offers the request/response patterns a GCS uses (command -> COMMAND_ACK,
-PARAM_* -> PARAM_VALUE). Every wait has a timeout; nothing here loops unbounded.
+PARAM_* -> PARAM_VALUE, mission upload / download through the protocol's own
+:class:`mission.mission_protocol.GcsMissionClient`). Every wait has a timeout; nothing here
+loops unbounded.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mission.mission_items import MissionPlan
+from mission.mission_protocol import GcsMissionClient, OperationResult, Step
 from sim_vehicle import hil_codec
 
 Message = mavlink.MAVLink_message
@@ -203,3 +207,37 @@ class GcsClient:
         if count is None or len(got) < count:
             raise GcsTimeout(f"parameter list incomplete: {len(got)} of {count}")
         return got
+
+    # --- missions (the protocol's own ground-station machine over this socket) --------------------
+    def mission_client(self) -> GcsMissionClient:
+        return GcsMissionClient(target_system=self.target_system, target_component=self.target_component,
+                                sysid=self.mav.srcSystem, compid=self.mav.srcComponent)
+
+    def run_mission_operation(self, client: GcsMissionClient, first: Step, *, timeout_s: float = 60.0) -> OperationResult:
+        """Drive ``client`` until its operation ends; cancelled (as TIMEOUT) after ``timeout_s``."""
+
+        def send(step: Step) -> None:
+            for out in step.messages:
+                self.send(out.message)
+
+        send(first)
+        deadline = time.monotonic() + timeout_s
+        while client.busy:
+            now = time.monotonic()
+            if now >= deadline:
+                send(client.cancel(now_s=now))
+                break
+            due = client.next_deadline_s if client.next_deadline_s is not None else now + 0.1
+            for msg in self._receive_once(max(min(due, deadline) - now, 1e-3)):
+                send(client.receive(msg, now_s=time.monotonic()))
+            send(client.poll(now_s=time.monotonic()))
+        assert client.result is not None
+        return client.result
+
+    def upload_mission(self, plan: MissionPlan, *, timeout_s: float = 60.0) -> OperationResult:
+        client = self.mission_client()
+        return self.run_mission_operation(client, client.upload(plan, now_s=time.monotonic()), timeout_s=timeout_s)
+
+    def download_mission(self, *, timeout_s: float = 60.0) -> OperationResult:
+        client = self.mission_client()
+        return self.run_mission_operation(client, client.download(now_s=time.monotonic()), timeout_s=timeout_s)

@@ -150,3 +150,77 @@ def test_same_seed_same_commands():
         loop.redecide()
         loop.run_s(10.0)
     assert a.commands == b.commands
+
+
+def _geo(toy, east: float, north: float, depth: float):
+    from mission.mission_items import GeoPosition
+
+    lat, lon = toy.to_geodetic(east, north)
+    return GeoPosition(lat_deg=float(lat), lon_deg=float(lon), depth_m=depth)
+
+
+def test_auto_flies_a_mission_on_the_estimate():
+    from autopilot.mission_executor import ItemReached, MissionState
+    from mission.mission_items import ChangeSpeed, MissionPlan, Surface, Waypoint
+
+    loop = Loop(seed=5)
+    loop.run_s(20.2)
+    plan = MissionPlan(items=(Waypoint(position=_geo(loop.map, 28.0, 12.0, 10.0), acceptance_radius_m=2.0),
+                              ChangeSpeed(speed_m_s=1.3),
+                              Waypoint(position=_geo(loop.map, 40.0, 20.0, 10.0), acceptance_radius_m=2.0),
+                              Surface()))
+    loop.nav.mission_load(plan)
+    loop.mode = Mode.AUTO
+    loop.redecide()
+    assert loop.nav.mission.state is MissionState.NOT_STARTED  # disarmed: not flying
+    assert loop.cmd.thrust_n == 0.0 and loop.nav.active_route is None
+    loop.armed = True
+    loop.redecide()
+    assert loop.nav.mission.state is MissionState.ACTIVE and loop.cmd.thrust_n > 0 and loop.cmd.depth_cmd_m == 10.0
+    route = loop.nav.active_route
+    assert route.source == "mission" and route.mission_seq == 0 and (route.leg_index, route.leg_count) == (1, 2)
+    assert np.allclose(route.waypoints_en_m[-1], (28.0, 12.0), atol=0.01) and route.planner == "localization-aware"
+    first_id = route.route_id
+    reached, speeds, closest = [], set(), {0: math.inf, 2: math.inf}
+    for _ in range(int(150e6 / DT_USEC)):
+        loop.step()
+        for event in loop.nav.drain_mission_events():
+            if isinstance(event, ItemReached):
+                reached.append(event.seq)
+        g = loop.nav.guidance
+        if g is not None and loop.nav.active_route is not None:
+            speeds.add((loop.nav.active_route.mission_seq, g.desired_speed_m_s))
+        for seq, wp in ((0, (28.0, 12.0)), (2, (40.0, 20.0))):
+            closest[seq] = min(closest[seq], math.hypot(loop.truth.east_m - wp[0], loop.truth.north_m - wp[1]))
+        if loop.nav.mission.state is MissionState.COMPLETE:
+            break
+    assert reached == [0, 1, 2, 3] and loop.nav.mission.state is MissionState.COMPLETE
+    assert closest[0] < 3.0 and closest[2] < 3.0  # the truth passed the waypoints
+    assert (0, 1.0) in speeds and (2, 1.3) in speeds  # DO_CHANGE_SPEED applies to the later leg
+    assert loop.truth.depth_m < 0.8 and loop.cmd.thrust_n == 0.0 and loop.cmd.depth_cmd_m == 0.0  # surfaced
+    assert loop.nav.active_route is None and first_id > 0
+    # Leaving AUTO after completion, then back: the mission starts over.
+    loop.mode = Mode.GUIDED
+    loop.step()
+    loop.mode = Mode.AUTO
+    loop.nav.mission_auto_requested()
+    loop.step()
+    assert loop.nav.mission.state is MissionState.ACTIVE and loop.nav.mission.current_seq == 0
+
+
+def test_auto_pauses_when_disarmed_and_not_idle_while_active():
+    from autopilot.mission_executor import MissionState
+    from mission.mission_items import LoiterTime, MissionPlan
+
+    loop = Loop(seed=7)
+    loop.run_s(20.2)
+    # A loiter at the surface: zero thrust at depth 0, yet the lockstep idle hold must not start.
+    loop.nav.mission_load(MissionPlan(items=(LoiterTime(position=_geo(loop.map, 15.5, 15.0, 0.0), time_s=60.0),)))
+    loop.armed, loop.mode = True, Mode.AUTO
+    loop.run_s(2.0)
+    assert loop.nav.mission.state is MissionState.ACTIVE
+    loop.run_s(40.0)
+    assert not loop.nav.idle() and loop.nav.mission.state is MissionState.ACTIVE
+    loop.armed = False
+    loop.step()
+    assert loop.nav.mission.state is MissionState.PAUSED and loop.cmd.thrust_n == 0.0

@@ -10,7 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.service import telemetry, tuning
-from autopilot.service.commander import Commander, Mode, Outcome
+from autopilot.service.commander import Commander, Mode, Outcome, decode_mode_request
 from autopilot.service.gcs_protocol import GcsProtocol
 from autopilot.service.links import LinkUrlError, parse_link_url
 from autopilot.service.params import ParamProtocol, ParamTable
@@ -44,6 +44,7 @@ class FakeVehicle:
         self.refuse_goal: str | None = None
         self.intervals: list[tuple] = []
         self.heartbeats = 0
+        self.mission_starts: list[tuple] = []
 
     @property
     def mode(self) -> Mode:
@@ -90,6 +91,33 @@ class FakeVehicle:
     def set_message_interval(self, peer, msg_id, interval_us):
         self.intervals.append((msg_id, interval_us))
         return None if msg_id == 30 else "no"
+
+    # missions: a 3-item plan
+    mission_total = 3
+    mission_seq = 0
+
+    def mission_start(self, first, last):
+        if not self.commander.armed:
+            return Outcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "Mission start refused: not armed")
+        self.mission_starts.append((first, last))
+        self.commander.set_mode(Mode.AUTO)
+        return Outcome(mavlink.MAV_RESULT_ACCEPTED, "started", changed=True)
+
+    def set_mission_current(self, seq):
+        if seq == -1:
+            seq = self.mission_seq
+        if not 0 <= seq < self.mission_total:
+            return f"mission item {seq} does not exist"
+        self.mission_seq = seq
+        return None
+
+    def mission_current(self):
+        from mission.mission_protocol import mission_current_message
+
+        return mission_current_message(seq=self.mission_seq, total=self.mission_total, mission_state=2, mission_id=7)
+
+    def return_to_launch(self):
+        return Outcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "RTL refused: no home position yet")
 
 
 @pytest.fixture
@@ -200,12 +228,62 @@ def test_guided_setpoints(proto):
     assert ack_of(out) == mavlink.MAV_RESULT_DENIED and "off the map" in out.texts[0][1]
 
 
-def test_mission_requests(proto):
+def test_mission_transfer_messages_are_not_the_protocols(proto):
+    # MISSION_COUNT / _REQUEST_LIST / _CLEAR_ALL belong to VehicleMissionServer (the service routes them).
     p, _ = proto
-    out = p.handle(rx(mavlink.MAVLink_mission_request_list_message(1, 1, 0)), peer=None)
-    assert out.to_sender[0].get_type() == "MISSION_COUNT" and out.to_sender[0].count == 0
-    out = p.handle(rx(mavlink.MAVLink_mission_count_message(1, 1, 3, 0)), peer=None)
-    assert out.to_sender[0].get_type() == "MISSION_ACK" and out.to_sender[0].type == mavlink.MAV_MISSION_UNSUPPORTED
+    for msg in (mavlink.MAVLink_mission_request_list_message(1, 1, 0), mavlink.MAVLink_mission_count_message(1, 1, 3, 0),
+                mavlink.MAVLink_mission_clear_all_message(1, 1, 0)):
+        out = p.handle(rx(msg), peer=None)
+        assert out.to_sender == [] and out.broadcast == [] and out.texts == []
+
+
+def test_mission_commands(proto):
+    p, v = proto
+    # MISSION_START needs armed: TEMPORARILY_REJECTED (arm first), then ACCEPTED into AUTO.
+    assert ack_of(command(p, 300, 0, 0)) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert ack_of(command(p, 300, -1, 0)) == mavlink.MAV_RESULT_DENIED
+    assert ack_of(command(p, 300, math.nan, 0)) == mavlink.MAV_RESULT_DENIED
+    v.commander.arm(prearm_problem=None, force=False)
+    assert ack_of(command(p, 300, 0, 0)) == mavlink.MAV_RESULT_ACCEPTED and v.mode is Mode.AUTO
+    assert ack_of(command(p, 300, 1, 2)) == mavlink.MAV_RESULT_ACCEPTED
+    assert ack_of(command(p, 300, 2, 1)) == mavlink.MAV_RESULT_ACCEPTED  # last < first: to the end
+    assert v.mission_starts[-3:] == [(0, None), (1, 2), (2, None)]
+    # DO_SET_MISSION_CURRENT: ACK + MISSION_CURRENT; FAILED (its spec) for an item that does not exist.
+    out = command(p, 224, 2)
+    assert ack_of(out) == mavlink.MAV_RESULT_ACCEPTED
+    current = [m for m in out.to_sender if m.get_type() == "MISSION_CURRENT"]
+    assert len(current) == 1 and current[0].seq == 2 and v.mission_seq == 2
+    assert ack_of(command(p, 224, -1)) == mavlink.MAV_RESULT_ACCEPTED and v.mission_seq == 2  # -1 = keep
+    out = command(p, 224, 7)
+    assert ack_of(out) == mavlink.MAV_RESULT_FAILED and "does not exist" in out.texts[0][1]
+    assert ack_of(command(p, 224, 0.5)) == mavlink.MAV_RESULT_DENIED
+    # MISSION_SET_CURRENT (the message MAVSDK sends): a MISSION_CURRENT broadcast, or a STATUSTEXT.
+    out = p.handle(rx(mavlink.MAVLink_mission_set_current_message(1, 1, 1)), peer=None)
+    assert [m.get_type() for m in out.broadcast] == ["MISSION_CURRENT"] and out.broadcast[0].seq == 1
+    out = p.handle(rx(mavlink.MAVLink_mission_set_current_message(1, 1, 9)), peer=None)
+    assert out.broadcast == [] and "does not exist" in out.texts[0][1]
+    # NAV_RETURN_TO_LAUNCH is a command too.
+    assert ack_of(command(p, 20)) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+
+def test_mode_request_encodings(proto):
+    # ArduSub numbers, PX4 main/sub as MAVSDK's start_mission sends them (p2 main 4 AUTO, p3 sub 4
+    # MISSION), and PX4's packed custom_mode (main << 16 | sub << 24).
+    assert decode_mode_request(3) is Mode.AUTO and decode_mode_request(4) is Mode.GUIDED
+    assert decode_mode_request(4, 4) is Mode.AUTO  # PX4 AUTO/MISSION, not ArduSub GUIDED
+    assert decode_mode_request(4, 3) is Mode.GUIDED  # PX4 AUTO/LOITER = hold
+    assert decode_mode_request((4 << 16) | (4 << 24)) is Mode.AUTO
+    assert decode_mode_request((4 << 16) | (3 << 24)) is Mode.GUIDED
+    for bad in ((5, 0), (4, 5), (4, 0.5), (6 << 16, 0), ((4 << 16) | (4 << 24) | 1, 0), (math.inf, 0)):
+        assert decode_mode_request(*bad) is None, bad
+    p, v = proto
+    flag = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert ack_of(command(p, 176, flag, 4, 4)) == mavlink.MAV_RESULT_ACCEPTED and v.mode is Mode.AUTO
+    assert ack_of(command(p, 176, flag, 19)) == mavlink.MAV_RESULT_ACCEPTED and v.mode is Mode.MANUAL
+    out = command(p, 176, flag, 4, 9)
+    assert ack_of(out) == mavlink.MAV_RESULT_DENIED and "PX4" in out.texts[0][1]
+    out = p.handle(rx(mavlink.MAVLink_set_mode_message(1, flag, (4 << 16) | (4 << 24))), peer=None)
+    assert ack_of(out) == mavlink.MAV_RESULT_ACCEPTED and v.mode is Mode.AUTO
 
 
 def test_gcs_heartbeats_only_from_ground_stations(proto):

@@ -98,3 +98,38 @@ def test_tlog_reads_back_with_mavutil(two_runs):
                  "COMMAND_ACK", "STATUSTEXT"):
         assert types.get(name, 0) > 0, (name, types)
     assert types["HIL_SENSOR"] > 2000
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_lauv_sitl_flies_a_mission_file(tmp_path):
+    """``lauv-sitl --mission FILE``: upload, arm, MISSION_START, every item reached, the same report."""
+    mission = ROOT / "examples" / "toy-mission.plan"
+    proc = subprocess.run(
+        [sys.executable, "-m", "sitl", "--mission", str(mission), "--out", str(tmp_path), "--seed", "0", "--no-progress"],
+        capture_output=True, text=True, timeout=RUN_TIMEOUT_S, start_new_session=True, cwd=str(ROOT),
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = json.loads((tmp_path / "results.json").read_text())[0]
+    assert row["scenario"] == "sitl-toy-mission" and row["planner"] == "localization-aware"
+    assert row["arrived_by"] == "mission complete"
+    assert row["mission"]["items"] == 5 and row["mission"]["items_reached"] == [0, 1, 2, 3, 4]
+    assert row["mission"]["complete"] == 1.0 and row["mission"]["all_items_reached"] == 1.0
+    assert row["reached_goal"] == 1.0  # the truth came within 3 m of the last waypoint
+    # The mission ends at the surface, where the GPS fix takes over within a few frames: the final
+    # error is the estimate's just before or just after that reset, whichever frame ends the run.
+    assert row["final_error_m"] < 5.0 and row["max_error_m"] < 5.0
+    assert (tmp_path / "run_sitl-toy-mission.png").stat().st_size > 10_000
+    assert "5/5 items reached" in proc.stdout and "COMPLETE" in proc.stdout
+
+
+def test_lauv_sitl_mission_arguments(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "sitl", "--out", str(tmp_path), *args], capture_output=True,
+                              text=True, timeout=60, start_new_session=True, cwd=str(ROOT))
+
+    missing = run("--mission", str(tmp_path / "nope.plan"))
+    assert missing.returncode == 2 and "no such file" in missing.stderr
+    both = run("--mission", str(ROOT / "examples" / "toy-mission.plan"), "--goal-east", "40", "--goal-north", "20")
+    assert both.returncode == 2 and "not both" in both.stderr

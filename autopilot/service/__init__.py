@@ -10,12 +10,14 @@ this package is the shell around it, split one concept per module:
 - :mod:`~autopilot.service.params` / :mod:`~autopilot.service.tuning`: the parameter protocol and
   the autopilot's parameter table, validated by the components' frozen dataclasses;
 - :mod:`~autopilot.service.commander`: arming and flight modes as a state machine;
-- :mod:`~autopilot.service.navigator`: surface fixes, dives, goals and routes around AutopilotCore;
+- :mod:`~autopilot.service.navigator`: surface fixes, dives, goals and routes around AutopilotCore,
+  and AUTO through the mission executor (:mod:`autopilot.mission_executor`);
 - :mod:`~autopilot.service.streams`: per-message telemetry intervals;
 - :mod:`~autopilot.service.telemetry`: MAVLink messages built from the vehicle state;
 - :mod:`~autopilot.service.failsafe`: link watchdogs (simulator, ground station);
 - :mod:`~autopilot.service.gcs_protocol`: what a ground-station message does (sans-I/O);
-- :mod:`~autopilot.service.service`: the asyncio wiring.
+- :mod:`~autopilot.service.service`: the asyncio wiring (also of the mission protocol,
+  :class:`mission.mission_protocol.VehicleMissionServer`, and the mission's persistence).
 
 See ``docs/autopilot.md`` for the behaviour a ground station sees.
 """

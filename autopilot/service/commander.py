@@ -6,7 +6,7 @@ HEARTBEAT carries and what DO_SET_MODE / SET_MODE take:
 ==========  ==  =====================================================================
 MANUAL      19  MANUAL_CONTROL sticks drive thrust and yaw torque; depth is held.
 GUIDED       4  fly to the goal of SET_POSITION_TARGET_* / DO_REPOSITION; hold after.
-AUTO         3  accepted; with no mission (missions come next) it holds like GUIDED.
+AUTO         3  fly the stored mission (:mod:`autopilot.mission_executor`); without one, hold.
 SURFACE      9  zero thrust, depth command 0 (also the failsafe mode).
 ==========  ==  =====================================================================
 
@@ -21,6 +21,13 @@ Transitions and their results (MAV_RESULT):
 - failsafe: ``force_mode`` switches regardless and says whether anything changed.
 
 Boot state: disarmed, MANUAL (as ArduSub).
+
+Mode requests (:func:`decode_mode_request`): DO_SET_MODE p2 / SET_MODE.custom_mode carry an
+ArduSub number above; for ground stations that treat a MAV_AUTOPILOT_GENERIC vehicle as PX4
+(MAVSDK's ``start_mission``, ``hold``), PX4's main/sub modes are also understood: DO_SET_MODE
+p2 = main mode with p3 = sub mode (p3 != 0), or the packed ``custom_mode`` (main << 16) |
+(sub << 24) of SET_MODE / HEARTBEAT: AUTO/MISSION (4/4) = AUTO, AUTO/LOITER (4/3) = GUIDED (hold).
+The HEARTBEAT always reports the ArduSub number.
 """
 
 from __future__ import annotations
@@ -54,6 +61,42 @@ def mode_from_number(number: float) -> Mode | None:
         return Mode(as_int)
     except ValueError:
         return None
+
+
+PX4_MAIN_MODE_AUTO = 4
+PX4_SUB_MODE_AUTO_LOITER = 3
+PX4_SUB_MODE_AUTO_MISSION = 4
+PX4_MODES: dict[tuple[int, int], Mode] = {
+    (PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_MISSION): Mode.AUTO,
+    (PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER): Mode.GUIDED,  # PX4 "Hold": we hold in GUIDED
+}
+ACCEPTED_ENCODINGS = ("ArduSub MANUAL 19, GUIDED 4, AUTO 3, SURFACE 9; "
+                      "PX4 main/sub AUTO/MISSION 4/4, AUTO/LOITER 4/3")
+
+
+def _as_int(value: float) -> int | None:
+    try:
+        as_int = int(value)
+    except (ValueError, OverflowError, TypeError):
+        return None
+    return as_int if as_int == value else None
+
+
+def decode_mode_request(custom_mode: float, sub_mode: float = 0.0) -> Mode | None:
+    """The mode a DO_SET_MODE (p2 = ``custom_mode``, p3 = ``sub_mode``) or a SET_MODE
+    (``custom_mode``) asks for, or None if it is none of the accepted encodings (module docstring)."""
+    if isinstance(sub_mode, (int, float)) and sub_mode == sub_mode and sub_mode != 0:
+        main, sub = _as_int(custom_mode), _as_int(sub_mode)
+        if main is None or sub is None:
+            return None
+        return PX4_MODES.get((main, sub))
+    mode = mode_from_number(custom_mode)
+    if mode is not None:
+        return mode
+    packed = _as_int(custom_mode)
+    if packed is None or not 0 < packed < 2**32 or packed & 0xFFFF:
+        return None
+    return PX4_MODES.get(((packed >> 16) & 0xFF, (packed >> 24) & 0xFF))
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,17 @@ to the sender:
 =====  ==============================  ============================================================
 400    COMPONENT_ARM_DISARM            p1 1 arm / 0 disarm; p2 21196 forces; TEMPORARILY_REJECTED
                                        while the pre-arm check fails
-176    DO_SET_MODE                     p1 must have MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2 = ArduSub
-                                       custom mode (MANUAL 19, GUIDED 4, AUTO 3, SURFACE 9);
-                                       PX4-style main/sub modes (p3) are not accepted
+176    DO_SET_MODE                     p1 must have MAV_MODE_FLAG_CUSTOM_MODE_ENABLED; p2 = ArduSub
+                                       custom mode (MANUAL 19, GUIDED 4, AUTO 3, SURFACE 9), or PX4
+                                       main/sub modes as MAVSDK sends them (p2 main, p3 sub: 4/4
+                                       AUTO/MISSION = AUTO, 4/3 AUTO/LOITER = GUIDED; or the packed
+                                       (main << 16) | (sub << 24)): commander.decode_mode_request
+300    MISSION_START                   p1 first item, p2 last item (0, or < p1: to the end); needs
+                                       armed (else TEMPORARILY_REJECTED) and a mission (else DENIED);
+                                       switches to AUTO
+224    DO_SET_MISSION_CURRENT          p1 = seq (-1 = the current one): ACK + MISSION_CURRENT;
+                                       FAILED (as its spec says) for an item that does not exist
+20     NAV_RETURN_TO_LAUNCH            GUIDED goal at home at the commanded depth
 512    REQUEST_MESSAGE                 p1 = message id: ACK then the message
 520    REQUEST_AUTOPILOT_CAPABILITIES  p1 = 1: ACK then AUTOPILOT_VERSION (deprecated form)
 511    SET_MESSAGE_INTERVAL            p1 = id, p2 = us (0 default, -1 off), for the sender's link
@@ -25,11 +33,15 @@ other  -                               UNSUPPORTED
 =====  ==============================  ============================================================
 
 A used parameter that is NaN or out of range -> DENIED (pymavlink 2.4.50's common dialect has
-no MAV_RESULT_INVALID). Also: SET_MODE (acked as DO_SET_MODE, as ArduPilot does),
-SET_POSITION_TARGET_GLOBAL_INT / _LOCAL_NED (GUIDED goals; no ACK exists, so a refusal is a
-STATUSTEXT and the previous goal is kept), MANUAL_CONTROL, PARAM_*, HEARTBEAT (GCS liveness),
-MISSION_REQUEST_LIST -> MISSION_COUNT 0, MISSION_COUNT (upload) -> MISSION_ACK UNSUPPORTED,
-MISSION_CLEAR_ALL -> MISSION_ACK ACCEPTED. Anything else is ignored.
+no MAV_RESULT_INVALID); an optional one that is NaN takes its default (the MAV_CMD convention:
+MAVSDK sends NaN for the parameters it does not use, e.g. ARM_DISARM's param2). Also: SET_MODE
+(acked as DO_SET_MODE, as ArduPilot does), SET_POSITION_TARGET_GLOBAL_INT / _LOCAL_NED (GUIDED
+goals; no ACK exists, so a refusal is a STATUSTEXT and the previous goal is kept),
+MANUAL_CONTROL, PARAM_*, HEARTBEAT (GCS liveness),
+MISSION_SET_CURRENT (answered with a MISSION_CURRENT broadcast, or a STATUSTEXT if the item does
+not exist). The mission transfer messages (MISSION_COUNT, _ITEM(_INT), _REQUEST(_INT),
+_REQUEST_LIST, _ACK, _CLEAR_ALL) never get here: the service routes them to
+``mission.mission_protocol.VehicleMissionServer``. Anything else is ignored.
 """
 
 from __future__ import annotations
@@ -41,7 +53,7 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.service.commander import ARM_FORCE_MAGIC, Mode, Outcome
+from autopilot.service.commander import ACCEPTED_ENCODINGS, ARM_FORCE_MAGIC, Mode, Outcome, decode_mode_request
 from autopilot.service.mavlink_peer import AUTOPILOT_COMPONENT_ID
 from autopilot.service.params import ParamProtocol
 from autopilot.service.ratelimit import RateLimitedLog
@@ -87,6 +99,12 @@ class VehicleControl(Protocol):
     def build_message(self, msg_id: int) -> mavlink.MAVLink_message | None | str:
         """The message, None if not available yet, or a reason string if not supported."""
     def set_message_interval(self, peer: object, msg_id: int, interval_us: float) -> str | None: ...
+    def mission_start(self, first: int, last: int | None) -> Outcome: ...
+    def set_mission_current(self, seq: int) -> str | None:
+        """Make ``seq`` (-1 = the current item) the current mission item; None if done, else why not."""
+    def mission_current(self) -> mavlink.MAVLink_message:
+        """MISSION_CURRENT as it is now."""
+    def return_to_launch(self) -> Outcome: ...
 
 
 @dataclass
@@ -122,9 +140,7 @@ class GcsProtocol:
             mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._param,
             mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._param,
             mavlink.MAVLINK_MSG_ID_PARAM_SET: self._param,
-            mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._mission_request_list,
-            mavlink.MAVLINK_MSG_ID_MISSION_COUNT: self._mission_count,
-            mavlink.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._mission_clear_all,
+            mavlink.MAVLINK_MSG_ID_MISSION_SET_CURRENT: self._mission_set_current,
         }
         self._commands = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
@@ -133,6 +149,9 @@ class GcsProtocol:
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_interval,
             mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
+            mavlink.MAV_CMD_MISSION_START: self._cmd_mission_start,
+            mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self._cmd_set_mission_current,
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_return_to_launch,
         }
 
     # --- entry ----------------------------------------------------------------------------------
@@ -173,35 +192,18 @@ class GcsProtocol:
     def _manual_control(self, msg, peer, out: Replies) -> None:
         self._vehicle.manual_input(msg.x, msg.y, msg.z, msg.r)
 
-    def _mission_request_list(self, msg, peer, out: Replies) -> None:
-        # No missions yet: an empty plan of the asked type (MAVSDK needs the answer to connect).
-        out.to_sender.append(
-            mavlink.MAVLink_mission_count_message(
-                target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent(),
-                count=0, mission_type=msg.mission_type,
-            )
-        )
-
-    def _mission_count(self, msg, peer, out: Replies) -> None:
-        out.to_sender.append(self._mission_ack(msg, mavlink.MAV_MISSION_UNSUPPORTED))
-        out.texts.append((SEV_WARNING, "Mission upload not supported yet"))
-
-    def _mission_clear_all(self, msg, peer, out: Replies) -> None:
-        out.to_sender.append(self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED))
-
-    @staticmethod
-    def _mission_ack(msg, result: int) -> mavlink.MAVLink_message:
-        return mavlink.MAVLink_mission_ack_message(
-            target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent(),
-            type=result, mission_type=msg.mission_type,
-        )
+    def _mission_set_current(self, msg, peer, out: Replies) -> None:
+        problem = self._vehicle.set_mission_current(int(msg.seq))
+        if problem is not None:
+            out.texts.append((SEV_WARNING, f"Set current refused: {problem}"))
+            return
+        out.broadcast.append(self._vehicle.mission_current())  # the spec's answer (MAVSDK waits for it)
 
     def _set_mode_msg(self, msg, peer, out: Replies) -> None:
         if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             result, text = DENIED, "SET_MODE: base_mode must have CUSTOM_MODE_ENABLED"
         else:
-            outcome = self._vehicle.set_mode(msg.custom_mode)
-            result, text = outcome.result, outcome.text
+            result, text = self._set_mode(msg.custom_mode, 0.0)
         out.to_sender.append(self._ack(msg, mavlink.MAV_CMD_DO_SET_MODE, result))
         if text:
             out.texts.append((SEV_INFO if result == ACCEPTED else SEV_WARNING, text))
@@ -282,10 +284,11 @@ class GcsProtocol:
     CommandResult = tuple[int, str | None, list]
 
     def _cmd_arm(self, p, frame, peer) -> CommandResult:
-        if not _finite(p[0], p[1]) or p[0] not in (0.0, 1.0):
+        if not _finite(p[0]) or p[0] not in (0.0, 1.0):
             return DENIED, f"ARM_DISARM: param1 must be 0 or 1, got {p[0]}", []
         if p[0] == 1.0:
-            outcome = self._vehicle.arm(force=p[1] == ARM_FORCE_MAGIC)
+            # An unused param may be NaN ("default", MAVSDK sends that): not forced.
+            outcome = self._vehicle.arm(force=_finite(p[1]) and p[1] == ARM_FORCE_MAGIC)
         else:
             outcome = self._vehicle.disarm()
         return outcome.result, outcome.text, []
@@ -295,7 +298,36 @@ class GcsProtocol:
             return DENIED, "DO_SET_MODE: param1/param2 must be finite", []
         if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return DENIED, "DO_SET_MODE: param1 must have CUSTOM_MODE_ENABLED", []
-        outcome = self._vehicle.set_mode(p[1])
+        result, text = self._set_mode(p[1], p[2] if _finite(p[2]) else 0.0)
+        return result, text, []
+
+    def _set_mode(self, custom_mode: float, sub_mode: float) -> tuple[int, str | None]:
+        mode = decode_mode_request(custom_mode, sub_mode)
+        if mode is None:
+            shown = f"{custom_mode:g}" + (f"/{sub_mode:g}" if sub_mode else "")
+            return DENIED, f"Mode {shown} unknown ({ACCEPTED_ENCODINGS})"
+        outcome = self._vehicle.set_mode(mode)
+        return outcome.result, outcome.text
+
+    # --- missions -------------------------------------------------------------------------------
+    def _cmd_mission_start(self, p, frame, peer) -> CommandResult:
+        last_p = p[1] if _finite(p[1]) else 0.0  # NaN = default: to the end
+        if not (_is_int(p[0]) and _is_int(last_p)) or p[0] < 0:
+            return DENIED, f"MISSION_START: items must be integers >= 0, got {p[0]}, {p[1]}", []
+        first, last = int(p[0]), int(last_p)
+        outcome = self._vehicle.mission_start(first, last if last > 0 and last >= first else None)
+        return outcome.result, outcome.text, []
+
+    def _cmd_set_mission_current(self, p, frame, peer) -> CommandResult:
+        if not _is_int(p[0]) or p[0] < -1:
+            return DENIED, f"DO_SET_MISSION_CURRENT: seq must be an integer >= -1, got {p[0]}", []
+        problem = self._vehicle.set_mission_current(int(p[0]))
+        if problem is not None:  # the command's own spec: FAILED for a seq out of range
+            return mavlink.MAV_RESULT_FAILED, f"Set current refused: {problem}", []
+        return ACCEPTED, None, [self._vehicle.mission_current()]
+
+    def _cmd_return_to_launch(self, p, frame, peer) -> CommandResult:
+        outcome = self._vehicle.return_to_launch()
         return outcome.result, outcome.text, []
 
     def _requested(self, msg_id: float) -> CommandResult:
@@ -326,8 +358,9 @@ class GcsProtocol:
         return ACCEPTED, None, []
 
     def _cmd_reposition(self, p, frame, peer) -> CommandResult:
-        if not _finite(p[1], p[4], p[5]):
+        if not _finite(p[4], p[5]):
             return DENIED, "DO_REPOSITION: position must be finite", []
+        flags = int(p[1]) if _finite(p[1]) else 0  # NaN = default (no flags)
         if frame is None:  # COMMAND_LONG: degrees as floats
             lat, lon = p[4], p[5]
         elif frame in _GLOBAL_FRAMES:
@@ -338,7 +371,7 @@ class GcsProtocol:
             return DENIED, f"DO_REPOSITION: lat/lon {lat}, {lon} invalid", []
         depth = -float(p[6]) if _finite(p[6]) else None  # NaN altitude = keep the mission depth
         if self._vehicle.mode is not Mode.GUIDED:
-            if not int(p[1]) & _REPOSITION_CHANGE_MODE:
+            if not flags & _REPOSITION_CHANGE_MODE:
                 return TEMPORARILY_REJECTED, "DO_REPOSITION needs GUIDED mode", []
             outcome = self._vehicle.set_mode(Mode.GUIDED)
             if outcome.result != ACCEPTED:

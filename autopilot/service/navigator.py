@@ -17,8 +17,16 @@ Surface and dive:
 
 Behaviours, from (armed, mode): disarmed or SURFACE -> zero thrust and depth 0; armed MANUAL ->
 MANUAL_CONTROL sticks (thrust, yaw torque; depth held, z moves it); armed GUIDED with an active
-route -> follow it; otherwise (GUIDED goal reached or none, AUTO without missions) -> hold:
-zero thrust at the depth last commanded.
+route -> follow it; armed AUTO -> what the mission executor (:mod:`autopilot.mission_executor`)
+says: follow the planned leg, hold, or surface; otherwise (GUIDED goal reached or none, AUTO
+without a mission or with it complete) -> hold: zero thrust at the depth last commanded.
+
+AUTO: the executor is asked every ``MISSION_STEP_S`` of simulation time (and at once after an
+operator action or when the follower finishes a leg) with the ESTIMATE, the measured depth and
+the simulation time; a new leg's route goes to ``AutopilotCore.set_route`` with the mission's
+cruise speed (DO_CHANGE_SPEED). Leaving AUTO or disarming pauses an active mission.
+:attr:`Navigator.active_route` is the route being flown (a GUIDED goal's, or the current AUTO
+leg's) for telemetry.
 
 Parameters (:mod:`~autopilot.service.tuning`): the core is rebuilt with the current PF_* and
 GUID_* values at each GPS reset, the planner reads PLN_* and NAV_DEPTH per goal.
@@ -35,13 +43,22 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.core import AutopilotConfig, AutopilotCore, ImuCalibration
-from autopilot.guidance import GuidanceOutput
+from autopilot.guidance import GuidanceOutput, WaypointFollower
 from autopilot.localizer import NavEstimate
+from autopilot.mission_executor import (
+    Event as MissionEvent,
+    ExecutorSettings,
+    MissionExecutor,
+    MissionState,
+    Target,
+    TargetKind,
+)
 from autopilot.planner import PlannedRoute, PlanningError, plan_route, plan_shortest_route
 from autopilot.service import tuning
 from autopilot.service.commander import Mode
 from autopilot.service.surface_fix import AveragedFix, SurfaceFixAverager, SurfaceFixParams
 from mission.bathymetry import BathymetryMap
+from mission.mission_items import MissionPlan
 from mission.vehicle_interface import ActuatorCommand, SensorSample
 
 log = logging.getLogger(__name__)
@@ -52,6 +69,7 @@ MANUAL_DEPTH_RATE_M_S = 0.5  # full z stick moves the held depth this fast
 LOCALISED_DEBOUNCE_S = 3.0  # simulation time a change of the localised flag must last to be announced
 LOCALISED_WATCH_S = 0.2  # how often (simulation time) the localised flag is looked at
 ZERO_COMMAND = ActuatorCommand(thrust_n=0.0, yaw_torque_n_m=0.0, depth_cmd_m=0.0)
+MISSION_STEP_S = 0.1  # simulation time between mission-executor updates (it costs an estimate)
 
 Notice = tuple[int, str]  # (MAV_SEVERITY, text)
 
@@ -82,6 +100,52 @@ class Goal:
     north_m: float
     depth_m: float
     route: PlannedRoute
+
+
+@dataclass(frozen=True, kw_only=True)
+class ActiveRoute:
+    """The route the vehicle is flying, for ground stations and telemetry.
+
+    ``route_id`` changes whenever a new route is handed to the follower (a new GUIDED goal, a new
+    AUTO leg, a leg planned again); ``source`` says which; ``mission_seq``, ``leg_index`` and
+    ``leg_count`` are set for AUTO legs. ``waypoints_en_m``, ``planner`` and ``length_m`` are the
+    :class:`~autopilot.planner.PlannedRoute`'s, so this duck-types as one.
+    """
+
+    route_id: int
+    source: str  # "guided" or "mission"
+    route: PlannedRoute
+    depth_m: float
+    goal_en_m: tuple[float, float]
+    mission_seq: int | None = None
+    leg_index: int | None = None
+    leg_count: int | None = None
+    cruise_speed_m_s: float | None = None  # None = GUID_SPEED
+
+    @property
+    def waypoints_en_m(self) -> np.ndarray:
+        return self.route.waypoints_en_m
+
+    @property
+    def planner(self) -> str:
+        return self.route.planner
+
+    @property
+    def length_m(self) -> float:
+        return self.route.length_m
+
+
+class _ServiceCore(AutopilotCore):
+    """AutopilotCore whose routes can be flown at a cruise speed other than its configured one
+    (DO_CHANGE_SPEED in a mission). AutopilotCore builds its follower from its own GuidanceParams;
+    this builds it with the speed replaced (the follower is the core's ``_follower``)."""
+
+    def set_route(self, waypoints_en_m, *, cruise_speed_m_s: float | None = None) -> None:
+        guidance = self.config.guidance
+        if cruise_speed_m_s is None or cruise_speed_m_s == guidance.cruise_speed_m_s:
+            super().set_route(waypoints_en_m)
+            return
+        self._follower = WaypointFollower(waypoints_en_m, replace(guidance, cruise_speed_m_s=float(cruise_speed_m_s)))
 
 
 class Navigator:
@@ -127,6 +191,16 @@ class Navigator:
         self._imu_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._last_average: AveragedFix | None = None  # set while at rest at the surface
         self.imu_ok = True
+        # The route handed to the core's follower: (ActiveRoute, cruise speed) or None.
+        self._route: ActiveRoute | None = None
+        self._route_counter = 0
+        self._mission = MissionExecutor(bathymetry)
+        self._mission_target: Target = Target(kind=TargetKind.IDLE)
+        self._mission_due_s = -math.inf
+        self._mission_force = True
+        self._mission_route_id: int | None = None  # the executor's id of the leg given to the core
+        self._mission_settings_version = -1
+        self._mission_settings: ExecutorSettings | None = None
 
     # --- state for telemetry -------------------------------------------------------------------
     @property
@@ -184,11 +258,47 @@ class Navigator:
 
     def active_waypoint_en_m(self) -> tuple[float, float] | None:
         g = self.guidance
-        if g is None or self._goal is None:
+        if g is None or self._route is None:
             return None
-        wps = self._goal.route.waypoints_en_m
+        wps = self._route.route.waypoints_en_m
         i = min(max(g.active_index, 0), len(wps) - 1)
         return float(wps[i][0]), float(wps[i][1])
+
+    @property
+    def active_route(self) -> ActiveRoute | None:
+        """The route being flown: the GUIDED goal's (while there is a goal) or the current AUTO
+        leg's (while the mission is ACTIVE); None otherwise."""
+        r = self._route
+        if r is None:
+            return None
+        if r.source == "guided":
+            return r if self._goal is not None else None
+        return r if self._mission.state is MissionState.ACTIVE and self._mission.leg is not None else None
+
+    # --- the mission (AUTO) ---------------------------------------------------------------------
+    @property
+    def mission(self) -> MissionExecutor:
+        """The executor (read its state; change it through the methods below)."""
+        return self._mission
+
+    def mission_load(self, plan: MissionPlan) -> None:
+        self._mission.load(plan)
+        self._mission_force = True
+
+    def mission_start(self, first: int, last: int | None) -> str | None:
+        self._mission_force = True
+        return self._mission.start(first, last)
+
+    def mission_set_current(self, seq: int) -> str | None:
+        self._mission_force = True
+        return self._mission.set_current(seq)
+
+    def mission_auto_requested(self) -> None:
+        self._mission_force = True
+        self._mission.auto_requested()
+
+    def drain_mission_events(self) -> list[MissionEvent]:
+        return self._mission.drain_events()
 
     def drain_notices(self) -> list[Notice]:
         out, self._notices = self._notices, []
@@ -220,6 +330,7 @@ class Navigator:
             and self._command.yaw_torque_n_m == 0.0
             and self._depth_cmd_m == 0.0
             and not self._following
+            and self._mission.state is not MissionState.ACTIVE  # a loiter at the surface must time out
         )
 
     # --- home ------------------------------------------------------------------------------
@@ -257,7 +368,8 @@ class Navigator:
         goal = Goal(east_m=east_m, north_m=north_m, depth_m=depth_m, route=route)
         self._goal = goal
         self._goal_reached = False
-        self._core.set_route(route.waypoints_en_m)
+        self._apply_route(ActiveRoute(route_id=0, source="guided", route=route, depth_m=depth_m,
+                                      goal_en_m=(east_m, north_m)))
         log.info(
             "goal (%.1f, %.1f) at %.1f m: %s route %.1f m, %d waypoints",
             east_m, north_m, depth_m, route.planner, route.length_m, len(route.waypoints_en_m),
@@ -268,7 +380,7 @@ class Navigator:
         return goal
 
     def clear_goal(self) -> None:
-        # AutopilotCore has no clear_route(); a cleared goal just stops being followed.
+        # A cleared goal just stops being followed (the follower keeps its route until the next).
         self._goal = None
         self._goal_reached = False
 
@@ -426,10 +538,10 @@ class Navigator:
         if self._core is None or self._core.config != config:
             if self._core is not None:
                 log.info("navigation core rebuilt with new parameters")
-            self._core = AutopilotCore(config, self._map, self._rng)
+            self._core = _ServiceCore(config, self._map, self._rng)
             self._core.initialise(east_m=east_m, north_m=north_m, theta_rad=theta_rad)
-            if self._goal is not None:
-                self._core.set_route(self._goal.route.waypoints_en_m)
+            if self._route is not None:  # the route being flown goes on in the new core
+                self._core.set_route(self._route.route.waypoints_en_m, cruise_speed_m_s=self._route.cruise_speed_m_s)
         self._core.set_imu_bias(*self._imu_bias)
         sa, sg = self._bias_sigmas if self._bias_sigmas is not None else (None, None)
         self._core.filter.reset(
@@ -449,11 +561,15 @@ class Navigator:
         step_cmd: ActuatorCommand | None = None,
     ) -> ActuatorCommand:
         self._following = False
+        if not armed or mode is not Mode.AUTO or self._core is None:
+            self._mission.disengage()
         if not armed or mode is Mode.SURFACE or self._core is None:
             self._depth_cmd_m = 0.0
             return ZERO_COMMAND
         if mode is Mode.MANUAL:
             return self._manual(sample, manual, wall_time_s)
+        if mode is Mode.AUTO:
+            return self._auto(sample, step_cmd)
         if mode is Mode.GUIDED and self._goal is not None and not self._goal_reached:
             self._following = True
             self._depth_cmd_m = self._goal.depth_m
@@ -470,6 +586,80 @@ class Navigator:
                 self._notices.append((mavlink.MAV_SEVERITY_INFO, f"Goal reached ({off:.1f} m by the estimate)"))
                 return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
             return replace(cmd, depth_cmd_m=self._depth_cmd_m)
+        return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
+
+    # --- AUTO ---------------------------------------------------------------------------------
+    def _apply_route(self, route: ActiveRoute) -> None:
+        """Hand a route to the follower (a new route id each time)."""
+        assert self._core is not None
+        self._route_counter += 1
+        self._route = replace(route, route_id=self._route_counter)
+        self._core.set_route(route.route.waypoints_en_m, cruise_speed_m_s=route.cruise_speed_m_s)
+        if route.source != "mission":
+            self._mission_route_id = None
+
+    def _executor_settings(self) -> ExecutorSettings:
+        if self._mission_settings is None or self._mission_settings_version != self._params.version:
+            values = self._params.values()
+            planner = plan_route if int(values["PLN_AWARE"]) else plan_shortest_route
+            params = tuning.planner_params(values)
+
+            def plan_leg(start, goal, depth_m: float) -> PlannedRoute:
+                return planner(self._map, start, goal, vehicle_depth_m=depth_m, params=params)
+
+            self._mission_settings = ExecutorSettings(acceptance_radius_m=float(values["GUID_ACC_RAD"]),
+                                                      plan_leg=plan_leg)
+            self._mission_settings_version = self._params.version
+        return self._mission_settings
+
+    def _auto(self, sample: SensorSample, step_cmd: ActuatorCommand | None) -> ActuatorCommand:
+        assert self._core is not None
+        ex = self._mission
+        t = sample.time_s
+        waiting = ex.state in (MissionState.NOT_STARTED, MissionState.PAUSED) and not ex.blocked
+        if self._mission_force or t >= self._mission_due_s or waiting:
+            # The estimate costs a pass over the particles: only when the executor can use it.
+            est = self.estimate if (waiting or ex.state is MissionState.ACTIVE) else None
+            following_leg = self._route is not None and self._route.source == "mission"
+            finished = self._mission_route_id if (following_leg and self._core.route_finished) else None
+            self._mission_target = ex.update(
+                now_s=t,
+                position_en_m=(est.east_m, est.north_m) if est is not None else None,
+                depth_m=sample.depth_m,
+                finished_route_id=finished,
+                home_en_m=self._home_en_m,
+                settings=self._executor_settings(),
+            )
+            self._mission_due_s = t + MISSION_STEP_S
+            self._mission_force = False
+        target = self._mission_target
+        if target.kind is TargetKind.FOLLOW:
+            leg = target.leg
+            assert leg is not None
+            if self._mission_route_id != leg.route_id:
+                self._apply_route(ActiveRoute(
+                    route_id=0, source="mission", route=leg.route, depth_m=leg.depth_m, goal_en_m=leg.target_en_m,
+                    mission_seq=leg.seq, leg_index=leg.index, leg_count=leg.count,
+                    cruise_speed_m_s=leg.cruise_speed_m_s))
+                self._mission_route_id = leg.route_id
+                step_cmd = None  # the step ran guidance on the previous route
+            self._following = True
+            self._depth_cmd_m = leg.depth_m
+            if step_cmd is not None:
+                cmd = step_cmd
+            else:
+                yaw_rate = sample.gyro_r_rad_s - self._imu_bias[2] if self.imu_ok else 0.0
+                cmd = self._core.command(yaw_rate)
+            if self._core.route_finished:
+                self._mission_force = True  # the executor decides what comes next, on the next frame
+                self._following = False
+                return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
+            return replace(cmd, depth_cmd_m=self._depth_cmd_m)
+        if target.kind is TargetKind.SURFACE:
+            self._depth_cmd_m = 0.0
+            return ZERO_COMMAND
+        if target.depth_m is not None:
+            self._depth_cmd_m = target.depth_m
         return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
 
     def _manual(self, sample: SensorSample, manual: ManualInput | None, wall_time_s: float) -> ActuatorCommand:

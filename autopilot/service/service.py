@@ -12,6 +12,15 @@ One event loop runs everything:
   resends while holding or while the simulator is lost (``keepalive_s``), watchdogs, telemetry
   streams, peer expiry and tlog flushes.
 
+Missions: :class:`mission.mission_protocol.VehicleMissionServer` is the vehicle's end of the
+mission protocol (wired as ``docs/missions.md`` says): ground-station messages in its
+``HANDLED_MSG_IDS`` go to it instead of :class:`GcsProtocol`, its replies go to the peer the
+transfer belongs to, it is polled from the wall-clock tick; an accepted plan is written to
+``<state-dir>/mission.plan`` (temporary file, fsync, ``os.replace``, directory fsync) BEFORE its
+MISSION_ACK leaves, reloaded at start, and handed to the navigator's mission executor, which
+flies it in AUTO (:mod:`autopilot.mission_executor`); its events become MISSION_ITEM_REACHED,
+MISSION_CURRENT and STATUSTEXT broadcasts.
+
 Idle hold (lockstep only): when the vehicle floats at rest at the surface with a complete
 surface fix and nothing is commanded (:meth:`Navigator.idle`), the autopilot stops advancing
 simulation time: it keeps resending the last frame (same counter, which the simulator answers
@@ -25,6 +34,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -32,6 +42,7 @@ from dataclasses import replace
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot.mission_executor import CurrentChanged, ItemReached, MissionState, Notice, StateChanged
 from autopilot.service import telemetry, tuning
 from autopilot.service.commander import Commander, Mode, Outcome
 from autopilot.service.config import ServiceConfig
@@ -39,7 +50,7 @@ from autopilot.service.failsafe import GcsLossAction, LinkEvent, LinkState, Watc
 from autopilot.service.gcs_protocol import GcsProtocol, Replies
 from autopilot.service.links import Address, DatagramEndpoint, LinkUrl, bind_host_for, open_endpoint
 from autopilot.service.mavlink_peer import MavlinkPeer
-from autopilot.service.navigator import ZERO_COMMAND, GoalRefused, ManualInput, Navigator
+from autopilot.service.navigator import ZERO_COMMAND, ActiveRoute, GoalRefused, ManualInput, Navigator
 from autopilot.service.params import ParamProtocol, ParamStore, ParamTable
 from autopilot.service.ratelimit import RateLimitedLog, TokenBucket
 from autopilot.service.sim_link import FrameKind, Received, SimSession
@@ -47,6 +58,9 @@ from autopilot.service.streams import StreamScheduler
 from autopilot.service.tlog import TlogWriter
 from autopilot.service.vehicle_state import SensorHealth, VehicleState
 from mission.bathymetry import BathymetryMap
+from mission.mission_files import MissionFileError, read_mission_file, write_mission_file
+from mission.mission_items import FRAME_GLOBAL, GeoPosition, MissionValidator, VehicleLimits
+from mission.mission_protocol import PlanAccepted, Step, UploadFailed, VehicleMissionServer
 from mission.vehicle_interface import ActuatorCommand
 
 log = logging.getLogger(__name__)
@@ -56,6 +70,25 @@ TLOG_FLUSH_S = 1.0
 GPS_FRESH_S = 1.0  # simulation time
 SONAR_FRESH_S = 5.0  # simulation time
 INT16_UNUSED = 32767  # MANUAL_CONTROL: axis not used
+MISSION_FILE = "mission.plan"  # in the state directory (QGroundControl .plan JSON)
+MISSION_MAX_ITEMS = 1000
+MISSION_MAX_DEPTH_M = 100.0
+MISSION_MAX_SPEED_M_S = 1.6  # full thrust (GUID_SPEED's range)
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+
+
+def fsync_directory(path) -> None:
+    """Make a rename in ``path`` durable (POSIX: the directory entry is data of the directory)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 class GcsPeer:
@@ -132,6 +165,12 @@ class AutopilotService:
         self._links: list[GcsLink] = []
         tlog_path = config.tlog_path or config.state_dir / time.strftime("lauv-autopilot-%Y%m%d-%H%M%S.tlog")
         self.tlog = TlogWriter(tlog_path, clock_s=unix_s)
+        # Missions (docs/missions.md, "Integrating into the autopilot service").
+        self.missions = VehicleMissionServer(validator=self._mission_validator(), sysid=self.sysid, compid=1,
+                                             on_plan_accepted=self._persist_plan)
+        self._mission_path = config.state_dir / MISSION_FILE
+        self._startup_text: tuple[int, str] | None = None
+        self._load_stored_mission()
 
     # --- lifecycle --------------------------------------------------------------------------
     async def start(self) -> None:
@@ -276,6 +315,7 @@ class AutopilotService:
         # request (it costs an estimate, and frames come much faster than telemetry goes out).
         for severity, text in self.navigator.drain_notices():
             self._text(severity, text)
+        self._drain_mission_events()
 
     def _wake(self) -> None:
         """Something a GCS did may change the command: re-decide on the held frame."""
@@ -317,6 +357,8 @@ class AutopilotService:
         self._resend_if_due(now)
         if self._gcs_watchdog.poll(now) is LinkEvent.LOST:
             self._gcs_lost()
+        self._route_mission(self.missions.poll(now_s=now))  # wall clock: the timeouts are the link's
+        self._drain_mission_events()
         self._refresh_state()
         self._streams(now)
         self._expire_peers(now)
@@ -374,6 +416,8 @@ class AutopilotService:
         st.active_waypoint_en_m = nav.active_waypoint_en_m()
         st.goal_en_m = (nav.goal.east_m, nav.goal.north_m) if nav.goal is not None else None
         st.home_en_m = nav.home_en_m
+        st.active_route = nav.active_route
+        self._refresh_mission_fields()
         st.sonar_range_m = sample.sonar_range_m if sample is not None else math.nan
         prearm = self.prearm_problem()
         st.health = SensorHealth(
@@ -407,6 +451,14 @@ class AutopilotService:
             self.tlog.write_message(msg)
             if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == 1:
                 continue  # our own traffic looped back
+            if self.missions.handles(msg):
+                try:
+                    step = self.missions.receive(msg, now_s=self._now(), peer=peer)
+                except Exception:  # a bug in the mission machine must not stop the vehicle
+                    log.exception("error handling %s from %s", msg.get_type(), addr)
+                    continue
+                self._route_mission(step)
+                continue
             try:
                 replies = self.protocol.handle(msg, peer)
             except Exception:  # a bug in one handler must not stop the vehicle
@@ -474,9 +526,125 @@ class AutopilotService:
                     log.info("ground station %s:%s silent, dropped", addr[0], addr[1])
                     del link.peers[addr]
 
+    # --- missions -----------------------------------------------------------------------------
+    @property
+    def active_route(self) -> ActiveRoute | None:
+        """The route being flown (a GUIDED goal's or the current AUTO leg's), for telemetry:
+        ``route_id`` changes with every new route; see :class:`ActiveRoute`."""
+        return self.navigator.active_route
+
+    def _mission_validator(self) -> MissionValidator:
+        return MissionValidator(bathymetry=self.map, limits=VehicleLimits(
+            max_depth_m=MISSION_MAX_DEPTH_M, clearance_m=float(self.params["PLN_CLEARANCE"]),
+            max_items=MISSION_MAX_ITEMS, max_speed_m_s=MISSION_MAX_SPEED_M_S))
+
+    def _load_stored_mission(self) -> None:
+        """The plan accepted before the last shutdown (or crash), if it still validates."""
+        path = self._mission_path
+        for stale in path.parent.glob(f".{path.name}.*.tmp"):  # a save interrupted by a crash
+            try:
+                stale.unlink()
+                log.warning("removed %s (left by an interrupted save)", stale)
+            except OSError:
+                pass
+        if not path.exists():
+            return
+        try:
+            plan = read_mission_file(path).plan
+        except MissionFileError as exc:
+            log.warning("stored mission unreadable, starting with none: %s", exc)
+            self._startup_text = (mavlink.MAV_SEVERITY_WARNING, f"Stored mission unreadable, none loaded: {exc}")
+            return
+        verdict = self.missions.load_plan(plan)
+        if not verdict.accepted:
+            log.warning("stored mission %s refused (%s), starting with none", path, verdict)
+            self._startup_text = (mavlink.MAV_SEVERITY_WARNING, f"Stored mission refused, none loaded: {verdict}")
+            return
+        self.navigator.mission_load(plan)
+        self.navigator.drain_mission_events()  # nobody to tell yet
+        log.info("mission of %d items loaded from %s (opaque_id 0x%08x)", len(plan), path, plan.opaque_id)
+
+    def _home_geo(self) -> GeoPosition | None:
+        home = self.navigator.home_en_m
+        if home is None:
+            return None
+        lat, lon = self.map.to_geodetic(home[0], home[1])
+        return GeoPosition(lat_deg=float(lat), lon_deg=float(lon), depth_m=0.0, frame=FRAME_GLOBAL)
+
+    def _persist_plan(self, event: PlanAccepted) -> None:
+        """VehicleMissionServer's on_plan_accepted: runs BEFORE the MISSION_ACK is returned, so a
+        ground station that saw ACCEPTED knows the plan is on disk."""
+        try:
+            write_mission_file(self._mission_path, event.plan, self._home_geo())  # temp, fsync, rename
+            fsync_directory(self._mission_path.parent)
+        except (OSError, ValueError) as exc:
+            log.error("mission accepted but not saved to %s: %s", self._mission_path, exc)
+            self._text(mavlink.MAV_SEVERITY_WARNING,
+                       f"Mission accepted but NOT saved: {getattr(exc, 'strerror', None) or exc}")
+            return
+        log.info("mission of %d items saved to %s", len(event.plan), self._mission_path)
+
+    def _route_mission(self, step: Step) -> None:
+        for out in step.messages:
+            if isinstance(out.peer, GcsPeer):
+                self._send_gcs(out.peer, out.message)
+            else:
+                log.error("mission reply %s without a peer: dropped", out.message.get_type())
+        for event in step.events:
+            if isinstance(event, PlanAccepted):
+                n = len(event.plan)
+                self._text(mavlink.MAV_SEVERITY_INFO, f"Mission accepted: {n} items" if n else "Mission cleared")
+                self.navigator.mission_load(event.plan)
+                self._drain_mission_events()
+                self._wake()
+            elif isinstance(event, UploadFailed):
+                if event.result is None:
+                    self._text(mavlink.MAV_SEVERITY_WARNING, "Mission upload timed out")
+                elif event.result == mavlink.MAV_MISSION_OPERATION_CANCELLED:
+                    self._text(mavlink.MAV_SEVERITY_WARNING, f"Mission upload cancelled: {event.reason}")
+                else:
+                    self._text(mavlink.MAV_SEVERITY_WARNING, f"Mission refused: {event.reason}")
+
+    def _refresh_mission_fields(self) -> None:
+        st = self.state
+        ex = self.navigator.mission
+        plan = self.missions.plan
+        st.mission_total = len(plan)
+        st.mission_seq = ex.current_seq if len(plan) else 0
+        st.mission_state = int(ex.state) if len(plan) else int(MissionState.NO_MISSION)
+        st.mission_mode = 1 if self.commander.mode is Mode.AUTO else 2
+        st.mission_id = plan.opaque_id
+
+    def _mission_current_msg(self) -> mavlink.MAVLink_message:
+        self._refresh_mission_fields()
+        return telemetry.mission_current(self.state, self.map)
+
+    def _drain_mission_events(self) -> None:
+        events = self.navigator.drain_mission_events()
+        if not events:
+            return
+        changed = False
+        for event in events:
+            if isinstance(event, ItemReached):
+                log.info("mission item %d reached", event.seq)
+                self._broadcast(telemetry.mission_item_reached(event.seq))
+            elif isinstance(event, CurrentChanged):
+                if 0 <= event.seq < len(self.missions.plan):
+                    self.missions.set_current(event.seq)  # downloads mark it current
+                changed = True
+            elif isinstance(event, StateChanged):
+                log.info("mission %s", event.state.name)
+                changed = True
+            elif isinstance(event, Notice):
+                self._text(event.severity, event.text)
+        if changed:  # the spec: MISSION_CURRENT on every change, not only at 1 Hz
+            self._broadcast(self._mission_current_msg())
+
     # --- parameters ---------------------------------------------------------------------------
     def _on_param(self, name: str, value: float) -> None:
         self.navigator.apply_params()
+        if name == "PLN_CLEARANCE" and hasattr(self, "missions"):
+            self.missions.validator = self._mission_validator()  # applies to the next validation
         if name == "FS_SIM_TIMEOUT":
             self._sim_watchdog.timeout_s = value
         elif name == "FS_GCS_TIMEOUT":
@@ -504,12 +672,58 @@ class AutopilotService:
     def set_mode(self, number: float) -> Outcome:
         before = self.commander.mode
         outcome = self.commander.set_mode(number, lockout="simulator link lost" if self.state.sim_lost else None)
-        if outcome.changed:
-            if before is Mode.GUIDED:
-                self.navigator.clear_goal()
-            if self.commander.mode is Mode.AUTO:
+        if outcome.result != ACCEPTED:
+            return outcome
+        if outcome.changed and before is Mode.GUIDED:
+            self.navigator.clear_goal()
+        if self.commander.mode is Mode.AUTO:
+            self.navigator.mission_auto_requested()  # a COMPLETE mission starts over, a failed leg is retried
+            if outcome.changed and len(self.missions.plan) == 0:
                 outcome = replace(outcome, text="Mode AUTO: no mission loaded, holding")
         return outcome
+
+    def mission_start(self, first: int, last: int | None) -> Outcome:
+        n = len(self.missions.plan)
+        if n == 0:
+            return Outcome(mavlink.MAV_RESULT_DENIED, "Mission start refused: no mission loaded")
+        if first >= n:
+            return Outcome(mavlink.MAV_RESULT_DENIED, f"Mission start refused: no item {first} ({n} items)")
+        if not self.commander.armed:
+            # A condition that changes (arm first), like the pre-arm refusals.
+            return Outcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "Mission start refused: not armed")
+        outcome = self.set_mode(Mode.AUTO)
+        if outcome.result != ACCEPTED:
+            return outcome
+        problem = self.navigator.mission_start(first, last)
+        if problem is not None:
+            return Outcome(mavlink.MAV_RESULT_DENIED, f"Mission start refused: {problem}")
+        self.missions.set_current(first)
+        upto = f" to {last}" if last is not None else ""
+        return Outcome(ACCEPTED, f"Mission started at item {first}{upto}", changed=True)
+
+    def set_mission_current(self, seq: int) -> str | None:
+        if seq == -1:
+            seq = self.navigator.mission.current_seq
+        problem = self.missions.set_current(seq)
+        if problem is not None:
+            return problem
+        return self.navigator.mission_set_current(seq)
+
+    def mission_current(self) -> mavlink.MAVLink_message:
+        return self._mission_current_msg()
+
+    def return_to_launch(self) -> Outcome:
+        home = self.navigator.home_en_m
+        if home is None:
+            return Outcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "RTL refused: no home position yet")
+        outcome = self.set_mode(Mode.GUIDED)
+        if outcome.result != ACCEPTED:
+            return outcome
+        depth = self.navigator.depth_cmd_m
+        problem = self.set_goal(home[0], home[1], depth)
+        if problem is not None:
+            return Outcome(mavlink.MAV_RESULT_DENIED, f"RTL refused: {problem}")
+        return Outcome(ACCEPTED, f"Returning to launch at {depth:.0f} m depth", changed=True)
 
     def set_goal(self, east_m: float, north_m: float, depth_m: float | None) -> str | None:
         try:
@@ -550,6 +764,10 @@ class AutopilotService:
         if self._gcs_watchdog.heard(self._now()) is LinkEvent.RESTORED:
             self.state.gcs_lost = False
             self._text(mavlink.MAV_SEVERITY_NOTICE, "GCS link regained")
+        if self._startup_text is not None:  # said once a ground station is there to read it
+            severity, text = self._startup_text
+            self._startup_text = None
+            self._text(severity, text)
 
     def build_message(self, msg_id: int) -> mavlink.MAVLink_message | None | str:
         if msg_id != mavlink.MAVLINK_MSG_ID_SYSTEM_TIME and msg_id not in telemetry.BUILDERS:

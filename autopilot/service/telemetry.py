@@ -36,6 +36,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.service.commander import Mode
 from autopilot.service.vehicle_state import VehicleState
 from mission.bathymetry import BathymetryMap
+from mission.mission_protocol import mission_current_message
 
 STATUSTEXT_LEN = 50
 UINT16_MAX = 65535
@@ -47,8 +48,7 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-    # Advertised before missions exist because MAVSDK will not connect without it; the vehicle
-    # answers MISSION_REQUEST_LIST with MISSION_COUNT 0 (the next issue adds missions).
+    # Missions travel as MISSION_ITEM_INT (MAVSDK will not even connect without this bit).
     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 )
 
@@ -412,9 +412,16 @@ def scaled_pressure(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLin
 
 
 def mission_current(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_message:
-    return mavlink.MAVLink_mission_current_message(
-        seq=0, total=0, mission_state=mavlink.MISSION_STATE_NO_MISSION, mission_mode=0
+    """MISSION_CURRENT with the MAVLink 2 extensions total, mission_state, mission_mode and
+    mission_id (= the plan's opaque_id)."""
+    return mission_current_message(
+        seq=_clamp_int(state.mission_seq, 0, UINT16_MAX), total=_clamp_int(state.mission_total, 0, UINT16_MAX),
+        mission_state=state.mission_state, mission_mode=state.mission_mode, mission_id=state.mission_id & 0xFFFFFFFF,
     )
+
+
+def mission_item_reached(seq: int) -> mavlink.MAVLink_message:
+    return mavlink.MAVLink_mission_item_reached_message(seq=_clamp_int(seq, 0, UINT16_MAX))
 
 
 def home_position(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_message | None:

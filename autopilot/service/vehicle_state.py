@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from autopilot.guidance import GuidanceOutput
 from autopilot.localizer import NavEstimate
@@ -56,6 +57,8 @@ class VehicleState:
     goal_en_m: tuple[float, float] | None = None
     following: bool = False
     home_en_m: tuple[float, float] | None = None
+    # The route being flown (navigator.ActiveRoute: a GUIDED goal's or the AUTO leg's), or None.
+    active_route: Any = None
     sonar_range_m: float = math.nan
     sonar_min_cm: int = 0
     sonar_max_cm: int = 0
@@ -66,6 +69,13 @@ class VehicleState:
     comm_errors: int = 0
     sim_retransmissions: int = 0
     sim_frames: int = 0
+    # MISSION_CURRENT: the executor's current item, the plan's size and opaque_id, MAV_MISSION_STATE,
+    # mission_mode (1 = in AUTO, 2 = suspended: any other mode)
+    mission_seq: int = 0
+    mission_total: int = 0
+    mission_state: int = 1  # MISSION_STATE_NO_MISSION
+    mission_mode: int = 2
+    mission_id: int = 0
 
     @property
     def time_boot_ms(self) -> int:
