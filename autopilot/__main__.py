@@ -20,6 +20,7 @@ from pathlib import Path
 
 from autopilot.service.config import DEFAULT_GCS_URLS, GCS_FAILSAFE_ACTIONS, ServiceConfig, default_state_dir
 from autopilot.service.links import LinkUrl, LinkUrlError, parse_link_url
+from telemetry.options import DEFAULT_ENDPOINT, TelemetryConfigError, add_zenoh_arguments, build_config, options_from_args
 
 
 def _positive(text: str) -> float:
@@ -95,6 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="answer a free-running simulator (lauv-sim --realtime)")
     p.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"], help="stderr log level (default INFO)")
+    # Telemetry: the autopilot listens on a loopback endpoint; the simulator and monitors connect.
+    add_zenoh_arguments(p, default_listen=(DEFAULT_ENDPOINT,))
     return p
 
 
@@ -113,7 +116,14 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         except LinkUrlError as exc:
             parser.error(f"argument --gcs: {exc}")
     try:
+        zenoh_options = options_from_args(a)
+        if zenoh_options.enabled:
+            build_config(zenoh_options)  # reads and checks a config file now: one clear error
+    except TelemetryConfigError as exc:
+        parser.error(str(exc))
+    try:
         config = ServiceConfig(
+            zenoh=zenoh_options,
             sim=sim,
             gcs=tuple(gcs),
             map_spec=a.map,

@@ -51,6 +51,8 @@ def _non_negative(text: str) -> float:
     return value
 
 
+from telemetry.options import DEFAULT_ENDPOINT, TelemetryConfigError, add_zenoh_arguments, child_arguments, options_from_args
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lauv-sitl", description=__doc__.split("\n\n")[0])
     p.add_argument("--map", default="toy", metavar="NAME|FILE", help="bathymetry map for both processes (default toy)")
@@ -78,7 +80,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "port) and wait for a ground station until Ctrl-C")
     p.add_argument("--log-level", default="WARNING", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level of the launcher (default WARNING)")
+    p.add_argument("--allow-remote", action="store_true", help="allow non-loopback Zenoh endpoints")
+    # Where the autopilot listens for Zenoh telemetry; the simulator connects there (lauv-monitor too).
+    add_zenoh_arguments(p, default_listen=(DEFAULT_ENDPOINT,))
     return p
+
+
+def zenoh_child_args(args: argparse.Namespace) -> tuple[list[str], list[str]]:
+    """(autopilot args, simulator args) for the Zenoh options; TelemetryConfigError if invalid."""
+    return child_arguments(options_from_args(args))
 
 
 def summarise(name: str, map_name: str, flight: FlightLog, result, *, seed: int, goal_radius_m: float,
@@ -137,13 +147,18 @@ def interactive(args: argparse.Namespace) -> int:
     dt = args.dt if args.dt is not None else DEFAULT_DT_S.get(key, 0.1)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    try:
+        ap_zenoh, sim_zenoh = zenoh_child_args(args)
+    except TelemetryConfigError as exc:
+        print(f"lauv-sitl: {exc}", file=sys.stderr)
+        return 2
     sim, sim_ready = start_sim(["--map", args.map, "--seed", str(args.seed), "--dt", f"{dt:g}",
-                                "--speedup", f"{args.speedup or 1.0:g}"], log_path=work / "lauv-sim.log")
+                                "--speedup", f"{args.speedup or 1.0:g}", *sim_zenoh], log_path=work / "lauv-sim.log")
     try:
         ap, ready = start_autopilot(
             ["--sim", sim_ready.url, "--map", args.map, "--seed", str(args.seed), "--particles", str(args.particles),
              "--state-dir", str(work / "state"), "--tlog", str(work / "autopilot.tlog"),
-             "--gcs", "udpin://127.0.0.1:0", "--gcs", "udpout://127.0.0.1:14550"],
+             "--gcs", "udpin://127.0.0.1:0", "--gcs", "udpout://127.0.0.1:14550", *ap_zenoh],
             log_path=work / "lauv-autopilot.log",
         )
     except BaseException:
@@ -151,6 +166,8 @@ def interactive(args: argparse.Namespace) -> int:
         raise
     print(f"simulator {sim_ready.url}; autopilot sysid {ready.sysid}, ground-station links {', '.join(ready.gcs_urls)}")
     print(f"e.g. mavproxy.py --master=udpout:127.0.0.1:{ready.udpin_port()}; logs in {work}; Ctrl-C to stop", flush=True)
+    if "--no-zenoh" not in ap_zenoh:
+        print("telemetry: lauv-monitor --zenoh-connect tcp/127.0.0.1:7447", flush=True)
     try:
         while not stop and sim.running and ap.running:
             time.sleep(0.2)
@@ -189,6 +206,11 @@ def run(args: argparse.Namespace) -> int:
     if args.mission is not None and not args.mission.is_file():
         print(f"lauv-sitl: --mission: {args.mission}: no such file", file=sys.stderr)
         return 2
+    try:
+        ap_zenoh, sim_zenoh = zenoh_child_args(args)
+    except TelemetryConfigError as exc:
+        print(f"lauv-sitl: {exc}", file=sys.stderr)
+        return 2
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     work = temporary_work_dir(out, args.keep_logs)
@@ -197,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
         map_spec=args.map, seed=args.seed, particles=args.particles, goal_en_m=goal_en, goal_latlon_deg=goal_ll,
         dt_s=dt, speedup=args.speedup, time_limit_s=args.time_limit, work_dir=work, progress=not args.no_progress,
         mission_file=args.mission,
+        extra_sim_args=tuple(sim_zenoh),
+        extra_autopilot_args=tuple(ap_zenoh),
     )
     t0 = time.monotonic()
     try:

@@ -154,7 +154,14 @@ class ChildProcess:
 
 
 def python_module(module: str, *args: str) -> list[str]:
-    """argv to run a module of this project with the current interpreter."""
+    """argv to run a module of this project with the current interpreter.
+
+    Children started without any Zenoh option get ``--no-zenoh``: the autopilot's default is
+    to listen on tcp/127.0.0.1:7447, and two of them (tests, benchmarks) cannot share that port.
+    ``lauv-sitl`` always passes its Zenoh options explicitly.
+    """
+    if module in ("autopilot", "sim_vehicle") and not any(a.startswith("--zenoh") or a == "--no-zenoh" for a in args):
+        args = (*args, "--no-zenoh")
     return [sys.executable, "-m", module, *args]
 
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from autopilot.service.links import LinkUrl, LinkUrlError
+from telemetry.options import ZenohOptions
 
 DEFAULT_GCS_URLS = ("udpin://127.0.0.1:0", "udpout://127.0.0.1:14550")  # as PX4 SITL
 GCS_FAILSAFE_ACTIONS = ("continue", "surface")
@@ -31,6 +32,8 @@ class ServiceConfig:
     allow_remote: bool = False
     # Command-line values of parameters (None = the stored or default value).
     sysid: int = 1
+    # Off for configs built by hand (in-process tests); the command line turns it on.
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions.disabled)
     particles: int | None = None
     vehicle_depth_m: float | None = None
     gcs_failsafe: str | None = None

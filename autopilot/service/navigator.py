@@ -215,6 +215,16 @@ class Navigator:
         return self._estimate_cache
 
     @property
+    def filter(self):
+        """The particle filter (read-only views of its arrays), or None before the first fix."""
+        if self._core is None:
+            return None
+        try:
+            return self._core.filter
+        except RuntimeError:  # core created, filter not initialised yet
+            return None
+
+    @property
     def guidance(self) -> GuidanceOutput | None:
         return self._core.last_guidance if (self._core is not None and self._following) else None
 

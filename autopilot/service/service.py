@@ -63,6 +63,10 @@ from mission.mission_items import FRAME_GLOBAL, GeoPosition, MissionValidator, V
 from mission.mission_protocol import PlanAccepted, Step, UploadFailed, VehicleMissionServer
 from mission.vehicle_interface import ActuatorCommand
 
+from telemetry import adapters as zenoh_adapters
+from telemetry.keys import HEALTH, MISSION, NAV, PARTICLES, ROUTE, SETPOINT, SONAR
+from telemetry.publisher import TelemetryConnectError, TelemetryPublisher
+
 log = logging.getLogger(__name__)
 
 TICK_S = 0.01
@@ -123,8 +127,12 @@ class AutopilotService:
         monotonic_s: Callable[[], float] = time.monotonic,
         unix_s: Callable[[], float] = time.time,
         on_ready: Callable[[str], None] | None = None,
+        zenoh_pub: TelemetryPublisher | None = None,
     ) -> None:
         self.config = config
+        # Zenoh telemetry (docs/telemetry.md); "telemetry" in this package is the MAVLink one.
+        self.zenoh_pub = zenoh_pub or TelemetryPublisher.disabled(system_id=config.sysid, role="autopilot")
+        self._published_route_id: int | None = None
         self.map = bathymetry
         self._now = monotonic_s
         self._unix = unix_s
@@ -299,6 +307,7 @@ class AutopilotService:
             log.debug("traceback", exc_info=True)
             cmd = ZERO_COMMAND
         self._after_decision()
+        self._publish_frame(rx)
         if not self._ready:
             self._ready = True
             self._on_ready(self.ready_line())
@@ -350,6 +359,68 @@ class AutopilotService:
         self._text(mavlink.MAV_SEVERITY_NOTICE, "Simulator link restored (staying in SURFACE)")
 
     # --- the tick -----------------------------------------------------------------------------
+    # --- Zenoh telemetry (queued by the publisher: never blocks the frame) ------------------------
+    def _publish_frame(self, rx: Received) -> None:
+        """Per frame: each key only when due (the estimate costs a pass over the particles)."""
+        tm, nav, sample = self.zenoh_pub, self.navigator, rx.sample
+        if not tm.enabled or sample is None:
+            return
+        try:
+            t = rx.time_usec / 1e6
+            pf = nav.filter
+            if tm.due(NAV) and (est := nav.estimate) is not None and pf is not None:
+                tm.publish(NAV, zenoh_adapters.nav_message(est, time_s=t, georef=self.map, depth_m=sample.depth_m,
+                                                           n_particles=pf.n_particles))
+            if tm.due(PARTICLES) and pf is not None:
+                tm.publish(PARTICLES, zenoh_adapters.particle_message(pf.particles, pf.log_weights, time_s=t))
+            if tm.due(SETPOINT) and (g := nav.guidance) is not None:
+                tm.publish(SETPOINT, zenoh_adapters.setpoint_message(
+                    g, time_s=t, waypoint_en_m=nav.active_waypoint_en_m(), depth_cmd_m=nav.depth_cmd_m))
+            if tm.due(SONAR):
+                tm.publish(SONAR, zenoh_adapters.sonar_message(
+                    time_s=t, range_m=sample.sonar_range_m, depth_m=sample.depth_m,
+                    max_range_m=self.state.sonar_max_cm / 100.0))
+        except Exception:  # telemetry must never take the control loop down
+            self._ratelog(logging.WARNING, "zenoh-frame", "telemetry publish failed")
+            log.debug("traceback", exc_info=True)
+
+    def _publish_status(self) -> None:
+        """Per tick: the route when it changes, mission and health (the publisher sends those on
+        a change and at 1 Hz)."""
+        tm, st = self.zenoh_pub, self.state
+        if not tm.enabled:
+            return
+        try:
+            t = st.sim_time_us / 1e6
+            active = st.active_route
+            route_id = active.route_id if active is not None else None
+            if route_id != self._published_route_id:
+                self._published_route_id = route_id
+                if active is not None:
+                    msg = zenoh_adapters.route_message(active.route, time_s=t, route_id=active.route_id, georef=self.map,
+                                                       depth_m=active.depth_m, goal_en_m=active.goal_en_m)
+                else:
+                    msg = zenoh_adapters.empty_route_message(time_s=t, route_id=0)
+                tm.publish(ROUTE, msg)
+            est = st.estimate
+            failsafe = st.sim_lost or (st.gcs_lost and st.mode is Mode.SURFACE)
+            goal = self.navigator.goal
+            tm.publish(MISSION, zenoh_adapters.mission_message(
+                time_s=t, mode=st.mode.name, armed=st.armed,
+                state=zenoh_adapters.mission_state(armed=st.armed, mode=st.mode.name, following=st.following,
+                                                   has_goal=goal is not None, failsafe=failsafe),
+                goal_en_m=st.goal_en_m, goal_depth_m=goal.depth_m if goal is not None else None,
+                estimate_en_m=(est.east_m, est.north_m) if est is not None else None,
+                current_item=int(st.mission_seq), item_count=int(st.mission_total),
+                mission_state=_MISSION_STATE_WORDS.get(int(st.mission_state), "none"),
+                opaque_id=int(st.mission_id) if st.mission_id else None))
+            tm.publish(HEALTH, zenoh_adapters.health_message(
+                st.health, time_s=t, sim_lost=st.sim_lost, gcs_lost=st.gcs_lost, prearm_problem=self.prearm_problem(),
+                comm_errors=st.comm_errors, sim_frames=st.sim_frames, sim_retransmissions=st.sim_retransmissions))
+        except Exception:
+            self._ratelog(logging.WARNING, "zenoh-status", "telemetry publish failed")
+            log.debug("traceback", exc_info=True)
+
     def _tick(self) -> None:
         now = self._now()
         if self._sim_watchdog.poll(now) is LinkEvent.LOST:
@@ -360,6 +431,7 @@ class AutopilotService:
         self._route_mission(self.missions.poll(now_s=now))  # wall clock: the timeouts are the link's
         self._drain_mission_events()
         self._refresh_state()
+        self._publish_status()
         self._streams(now)
         self._expire_peers(now)
         if now - self._last_flush_s >= TLOG_FLUSH_S:
@@ -780,6 +852,9 @@ class AutopilotService:
         return peer.streams.set_interval_us(msg_id, interval_us, self._now())
 
 
+_MISSION_STATE_WORDS = {1: "none", 2: "not_started", 3: "active", 4: "paused", 5: "complete"}
+
+
 def main(config: ServiceConfig) -> int:
     """Run the autopilot until SIGINT/SIGTERM; returns the exit status."""
     import signal
@@ -803,9 +878,14 @@ def main(config: ServiceConfig) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        service = AutopilotService(config, bathymetry)
+        service = AutopilotService(config, bathymetry, zenoh_pub=zenoh_pub)
         await service.run(stop)
 
+    try:
+        zenoh_pub = TelemetryPublisher.open(config.zenoh, system_id=config.sysid, role="autopilot")
+    except TelemetryConnectError as exc:
+        log.error("%s", exc)
+        return 1
     try:
         asyncio.run(run())
     except OSError as exc:  # e.g. a port in use
@@ -814,6 +894,8 @@ def main(config: ServiceConfig) -> int:
     except ValueError as exc:  # a stored/command-line parameter the components refuse
         log.error("%s", exc)
         return 2
+    finally:
+        zenoh_pub.close()
     return 0
 
 
