@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from sim_vehicle import hil_codec
 from sim_vehicle.lockstep import LockstepEvent, LockstepMachine
 
+from mission.ratelimit import RateLimitedLog
 from telemetry import adapters
 from telemetry.keys import TRUTH
 from telemetry.publisher import TelemetryPublisher
@@ -83,29 +84,6 @@ class ServerConfig:
     @property
     def bind_host(self) -> str:
         return "127.0.0.1" if self.host.lower() == "localhost" else self.host
-
-
-class RateLimitedLog:
-    """Log a message once per ``interval_s`` per key, then how many similar ones were dropped."""
-
-    def __init__(self, logger: logging.Logger, interval_s: float, clock: Callable[[], float] = time.monotonic):
-        self._log = logger
-        self._interval_s = interval_s
-        self._clock = clock
-        self._state: dict[str, tuple[float, int]] = {}  # key -> (last logged at, suppressed since)
-
-    def __call__(self, level: int, key: str, msg: str, *args: object) -> None:
-        if not self._log.isEnabledFor(level):
-            return
-        now = self._clock()
-        last, suppressed = self._state.get(key, (-math.inf, 0))
-        if now - last < self._interval_s:
-            self._state[key] = (last, suppressed + 1)
-            return
-        if suppressed:
-            msg = f"{msg} ({suppressed} similar suppressed)"
-        self._log.log(level, msg, *args)
-        self._state[key] = (now, 0)
 
 
 def _format_addr(addr: Address) -> str:

@@ -38,6 +38,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from mission.ratelimit import RateLimitedLog
 from telemetry.keys import (
     DEFAULT_KEYS,
     HEALTH,
@@ -59,6 +60,7 @@ from telemetry.schemas import Message, ParticleCloudV1, StatusV1
 
 if TYPE_CHECKING:
     import zenoh
+
 
 log = logging.getLogger(__name__)
 
@@ -98,23 +100,6 @@ class _KeyState:
     spec: KeySpec
     last_s: float = -math.inf  # clock time of the last accepted sample
     last_change: tuple | None = None
-
-
-class _RateLimitedLog:
-    def __init__(self, interval_s: float, clock_s: Callable[[], float]) -> None:
-        self._interval_s = interval_s
-        self._clock_s = clock_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = collections.defaultdict(int)
-
-    def __call__(self, level: int, key: str, msg: str, *args: object) -> None:
-        now = self._clock_s()
-        if now - self._last.get(key, -math.inf) < self._interval_s:
-            self._suppressed[key] += 1
-            return
-        n = self._suppressed.pop(key, 0)
-        self._last[key] = now
-        log.log(level, msg + (f" ({n} more since)" if n else ""), *args)
 
 
 class TelemetryPublisher:
@@ -157,7 +142,7 @@ class TelemetryPublisher:
         self._closed = False
         self._stop = threading.Event()
         self._poll_s = worker_poll_s
-        self._ratelog = _RateLimitedLog(ERROR_LOG_INTERVAL_S, time.monotonic)
+        self._ratelog = RateLimitedLog(log, ERROR_LOG_INTERVAL_S)
         self._worker: threading.Thread | None = None
         self._publishers: dict[str, Any] = {}
         self._latched: dict[str, tuple[bytes, float]] = {}  # suffix -> (payload, clock time sent)
