@@ -19,85 +19,19 @@ clock so that the callers' timeouts are testable.
 
 from __future__ import annotations
 
-import ipaddress
 import logging
-import re
 import select
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Literal
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mission.link_url import LinkUrl, LinkUrlError, is_loopback_host, parse_link_url
+
 log = logging.getLogger(__name__)
 
-Scheme = Literal["udpin", "udpout"]
-_URL_RE = re.compile(r"^(?P<scheme>[a-z]+)://(?:\[(?P<v6>[^\]]+)\]|(?P<host>[^:/\[\]]+)):(?P<port>\d{1,5})$")
 MAX_DATAGRAM = 65535
-
-
-class LinkUrlError(ValueError):
-    """A link URL that cannot be used; the message says why."""
-
-
-def is_loopback_host(host: str) -> bool:
-    if host.lower() == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-@dataclass(frozen=True, kw_only=True)
-class LinkUrl:
-    scheme: Scheme
-    host: str
-    port: int
-
-    def __post_init__(self) -> None:
-        if self.scheme not in ("udpin", "udpout"):
-            raise LinkUrlError(f"unknown link scheme {self.scheme!r} (udpin or udpout)")
-        if not 0 <= self.port <= 65535:
-            raise LinkUrlError(f"port must be in 0..65535, got {self.port}")
-        if self.scheme == "udpout" and self.port == 0:
-            raise LinkUrlError("udpout:// needs the vehicle's port, got 0")
-        if self.host.lower() != "localhost":
-            try:
-                ipaddress.ip_address(self.host)
-            except ValueError:
-                raise LinkUrlError(f"host must be an IP address or localhost, got {self.host!r}") from None
-
-    @property
-    def ip(self) -> str:
-        return "127.0.0.1" if self.host.lower() == "localhost" else self.host
-
-    @property
-    def is_ipv6(self) -> bool:
-        return ":" in self.ip
-
-    @property
-    def is_loopback(self) -> bool:
-        return is_loopback_host(self.host)
-
-    def __str__(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"{self.scheme}://{host}:{self.port}"
-
-
-def parse_link_url(text: str, *, allow_remote: bool = False) -> LinkUrl:
-    """``udpin://HOST:PORT`` or ``udpout://HOST:PORT``; remote hosts only with ``allow_remote``."""
-    m = _URL_RE.match(text.strip())
-    if m is None:
-        raise LinkUrlError(f"expected udpin://HOST:PORT or udpout://HOST:PORT, got {text!r}")
-    if m["scheme"] not in ("udpin", "udpout"):
-        raise LinkUrlError(f"scheme {m['scheme']!r} not supported (udpin or udpout), got {text!r}")
-    url = LinkUrl(scheme=m["scheme"], host=m["v6"] or m["host"], port=int(m["port"]))  # type: ignore[arg-type]
-    if not allow_remote and not url.is_loopback:
-        raise LinkUrlError(f"{url}: {url.host} is not a loopback address (use --allow-remote to permit it)")
-    return url
 
 
 def new_parser() -> mavlink.MAVLink:

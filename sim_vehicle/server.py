@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import enum
-import ipaddress
 import logging
 import math
 import time
@@ -31,6 +30,7 @@ from dataclasses import dataclass
 from sim_vehicle import hil_codec
 from sim_vehicle.lockstep import LockstepEvent, LockstepMachine
 
+from mission.link_url import is_loopback_host
 from mission.ratelimit import RateLimitedLog
 from telemetry import adapters
 from telemetry.keys import TRUTH
@@ -46,14 +46,6 @@ class Mode(enum.Enum):
     REALTIME = "realtime"
 
 
-def is_loopback_host(host: str) -> bool:
-    """True for a loopback IP literal or ``localhost`` (no name resolution is attempted)."""
-    if host.lower() == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 @dataclass(frozen=True, kw_only=True)
