@@ -13,48 +13,14 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from autopilot.service.config import DEFAULT_GCS_URLS, GCS_FAILSAFE_ACTIONS, ServiceConfig, default_state_dir
 from autopilot.service.links import LinkUrl, LinkUrlError, parse_link_url
+from mission.cli_types import int_in as _int_in, non_negative as _non_negative, positive as _positive
 from telemetry.options import DEFAULT_ENDPOINT, TelemetryConfigError, add_zenoh_arguments, build_config, options_from_args
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return value
-
-
-def _int_in(lo: int, hi: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text, 10)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {text!r}")
-        return value
-
-    parse.__name__ = "integer"
-    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:

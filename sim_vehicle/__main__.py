@@ -23,6 +23,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from mission.cli_types import finite as _finite, int_in as _int_in, non_negative as _non_negative, probability as _probability
 from mission.bathymetry import BathymetryMap, MapError
 from mission.builtin_maps import SALISH_START_EN_M, TOY_START_EN_M
 from mission.maps import BUILTIN_MAPS, load_map
@@ -78,30 +79,6 @@ class CliConfig:
 
 
 # --- argparse value types (their messages name the option through argparse) ---------------------
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = _finite(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
-
-
-def _probability(text: str) -> float:
-    value = _finite(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
-    return value
-
-
 def _dt_usec(text: str) -> int:
     value = _finite(text)
     if not 0 < value <= MAX_DT_S:
@@ -111,20 +88,6 @@ def _dt_usec(text: str) -> int:
     if usec < 1 or abs(value * 1e6 - usec) > 1e-3:
         raise argparse.ArgumentTypeError(f"must be a whole number of microseconds, got {text!r}")
     return usec
-
-
-def _int_in(lo: int, hi: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text, 10)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {text!r}")
-        return value
-
-    parse.__name__ = "integer"
-    return parse
 
 
 def _listen(text: str) -> Listen:

@@ -18,10 +18,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from mission.cli_types import finite as _finite, non_negative as _non_negative
 from mission.bathymetry import MapError
 from mission.maps import load_map
 from sitl.evaluation import evaluate, read_trajectories, write_results
 from sitl.mission import DEFAULT_DT_S, DEFAULT_GOAL_RADIUS_M, FlightConfig, FlightLog, fly, route_array, temporary_work_dir
+from telemetry.options import DEFAULT_ENDPOINT, TelemetryConfigError, add_zenoh_arguments, child_arguments, options_from_args
 
 log = logging.getLogger("sitl")
 
@@ -33,25 +35,6 @@ class _Route:
     waypoints_en_m: object
     planner: str
 
-
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = _finite(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
-
-
-from telemetry.options import DEFAULT_ENDPOINT, TelemetryConfigError, add_zenoh_arguments, child_arguments, options_from_args
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lauv-sitl", description=__doc__.split("\n\n")[0])
