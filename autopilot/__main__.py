@@ -20,7 +20,7 @@ from pathlib import Path
 from autopilot.service.config import DEFAULT_GCS_URLS, GCS_FAILSAFE_ACTIONS, ServiceConfig, default_state_dir
 from autopilot.service.links import LinkUrl, LinkUrlError, parse_link_url
 from mission.cli_types import int_in as _int_in, non_negative as _non_negative, positive as _positive
-from telemetry.options import DEFAULT_ENDPOINT, TelemetryConfigError, add_zenoh_arguments, build_config, options_from_args
+from telemetry.options import DEFAULT_ENDPOINT, add_zenoh_arguments, options_or_exit
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -81,12 +81,7 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
             gcs.append(parse_link_url(text, schemes=("udpin", "udpout"), allow_remote=a.allow_remote))
         except LinkUrlError as exc:
             parser.error(f"argument --gcs: {exc}")
-    try:
-        zenoh_options = options_from_args(a)
-        if zenoh_options.enabled:
-            build_config(zenoh_options)  # reads and checks a config file now: one clear error
-    except TelemetryConfigError as exc:
-        parser.error(str(exc))
+    zenoh_options = options_or_exit(parser, a)
     try:
         config = ServiceConfig(
             zenoh=zenoh_options,

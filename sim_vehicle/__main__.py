@@ -32,14 +32,7 @@ from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig
 from sim_vehicle.sensors import ImuNoise, SonarParams
 from sim_vehicle.server import BoundServer, Mode, ServerConfig, is_loopback_host, serve
 
-from telemetry.options import (
-    DEFAULT_ENDPOINT,
-    TelemetryConfigError,
-    ZenohOptions,
-    add_zenoh_arguments,
-    build_config,
-    options_from_args,
-)
+from telemetry.options import DEFAULT_ENDPOINT, ZenohOptions, add_zenoh_arguments, options_or_exit
 from telemetry.publisher import TelemetryConnectError, TelemetryPublisher
 
 log = logging.getLogger("sim_vehicle")
@@ -191,12 +184,7 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         )
     except ValueError as exc:
         parser.error(f"argument --listen/--speedup: {exc}")
-    try:
-        zenoh_options = options_from_args(a)
-        if zenoh_options.enabled:
-            build_config(zenoh_options)  # reads and checks a config file now: one clear error
-    except TelemetryConfigError as exc:
-        parser.error(str(exc))
+    zenoh_options = options_or_exit(parser, a)
     return CliConfig(
         zenoh=zenoh_options,
         map_spec=a.map,

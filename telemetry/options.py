@@ -357,6 +357,18 @@ def describe_config(conf: zenoh.Config) -> str:
 
 
 
+def options_or_exit(parser: argparse.ArgumentParser, args: argparse.Namespace) -> ZenohOptions:
+    """The Zenoh options of a program's arguments, with a config file read and checked now, so
+    that a malformed file or endpoint is one clear argparse error (exit 2) at start-up."""
+    try:
+        options = options_from_args(args)
+        if options.enabled:
+            build_config(options)
+    except TelemetryConfigError as exc:
+        parser.error(str(exc))
+    return options
+
+
 def child_arguments(options: ZenohOptions) -> tuple[list[str], list[str]]:
     """For a launcher (``lauv-sitl``) that starts both processes: (autopilot args, simulator args).
 
