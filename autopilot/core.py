@@ -31,8 +31,9 @@ def terrain_nav_filter_params(**overrides) -> ParticleFilterParams:
         n_particles=200,
         resample_period=130,
         estimate_imu_bias=True,
-        accel_noise_m_s2=0.02,
-        gyro_noise_rad_s=0.1,
+        # Table 1 gyro sigma, a little above the accelerometer's, per sample at 50 Hz.
+        accel_noise_density_m_s2_rthz=0.02 * math.sqrt(0.02),
+        gyro_noise_density_rad_s_rthz=0.1 * math.sqrt(0.02),
     )
     settings.update(overrides)
     return ParticleFilterParams(**settings)
@@ -171,8 +172,9 @@ class AutopilotCore:
     def estimate(self) -> NavEstimate:
         return self.filter.estimate()
 
-    def step(self, sample: SensorSample, dt_s: float) -> ActuatorCommand:
-        """Fuse one sensor sample (covering the last ``dt_s``) and return the next command."""
+    def step(self, sample: SensorSample, dt_s: float, *, compass_theta_rad: float = math.nan) -> ActuatorCommand:
+        """Fuse one sensor sample (covering the last ``dt_s``) and a compass heading (NaN: none;
+        used when the filter's compass_sigma_rad > 0) and return the next command."""
         bu, bv, bg = self._imu_bias
         if bu or bv or bg:
             sample = replace(
@@ -181,7 +183,7 @@ class AutopilotCore:
                 accel_v_m_s2=sample.accel_v_m_s2 - bv,
                 gyro_r_rad_s=sample.gyro_r_rad_s - bg,
             )
-        self.filter.step(sample, dt_s)
+        self.filter.step(sample, dt_s, compass_theta_rad=compass_theta_rad)
         return self.command(sample.gyro_r_rad_s)
 
     def command(self, yaw_rate_rad_s: float = 0.0) -> ActuatorCommand:

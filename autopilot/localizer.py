@@ -36,7 +36,9 @@ import importlib.util
 import logging
 import math
 import numbers
+from collections import deque
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -96,6 +98,15 @@ def _resolve_backend(params: "ParticleFilterParams") -> str:
     return "numpy"
 
 
+@lru_cache(maxsize=256)
+def _chi2_mean_threshold(dof: int, quantile: float) -> float:
+    """Quantile of chi2(dof) / dof: the largest window mean of dof NIS values a consistent filter
+    exceeds with probability 1 - quantile."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(quantile, dof) / dof)
+
+
 def _wrap_angle(angle_rad):
     """Wrap to [-pi, pi)."""
     return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
@@ -116,24 +127,45 @@ class ParticleFilterParams:
     init_sigma_theta_rad: float = 0.02
     init_sigma_u_m_s: float = 0.05
     init_sigma_v_m_s: float = 0.02
-    # Process noise (paper step 2: predictions "perturbed by random variables").
-    # Added to each particle's copy of the measured acceleration. The accelerometer of Table 1
-    # is N(0.01, 0.001): its 0.01 m/s^2 bias, not its 0.001 noise, dominates (0.6 m/s and 18 m
-    # of dead-reckoning error after 60 s), and the bias is not estimated, so the particles'
-    # velocities must diffuse fast enough for the sonar to select those that absorb it. With
-    # 0.02 the cloud drifted with the bias and the filter diverged in every one of 24 trials
-    # (4 rugged maps x 6 seeds, 60 s, Table 1 IMU); with 0.1 it tracked.
-    accel_noise_m_s2: float = 0.1
-    # Twice the gyroscope's sigma of Table 1 (0.1 rad/s): the heading must also absorb the
-    # unmodelled gyro bias (0.01 rad/s) and the heading/sway ambiguity, and 200 particles
-    # re-diversify too slowly after a resampling with 0.1 (larger errors in trials).
-    gyro_noise_rad_s: float = 0.2
-    position_noise_m: float = 0.02  # random walk per sample: unmodelled motion (currents, slip)
-    # Measurement: sigma_w of eq. 3. Larger than the sonar's 0.2 m (Table 1) because the
-    # likelihood must also absorb the bilinear-interpolation error of the map, the map's own
-    # error and the sonar's footprint on a slope; MBARI TRN adds 1 m^2 of map variance for the
-    # same reason. Too small a sigma_w makes the weights collapse onto a single particle.
+    # Process noise (paper step 2: predictions "perturbed by random variables"), as DENSITIES so
+    # that the cloud's growth over a given time does not depend on the sample time: a white
+    # acceleration noise of density q (m/s^2/sqrt(Hz)) adds q*sqrt(dt) of velocity per sample, a
+    # random walk of density q (m/sqrt(s)) adds q*sqrt(dt) of position (Groves, *Principles of
+    # GNSS, Inertial, and Multisensor Integrated Navigation*, ch. 4 and 14). The defaults are the
+    # per-sample figures the paper's toy was tuned with, read at its 50 Hz (sigma * sqrt(0.02 s)):
+    # a toy run at 0.02 s is unchanged.
+    # Accelerometer: Table 1 is N(0.01, 0.001); the 0.01 m/s^2 bias, not the 0.001 noise,
+    # dominates dead reckoning, and the paper's filter does not estimate it, so its particles'
+    # velocities must diffuse fast enough for the sonar to select those that absorb it (0.1
+    # per sample at 50 Hz; with 0.02 the cloud drifted with the bias in 24 of 24 trials).
+    accel_noise_density_m_s2_rthz: float = 0.1 * math.sqrt(0.02)
+    # Twice the gyroscope's Table 1 sigma (0.1 rad/s per sample at 50 Hz): the heading must also
+    # absorb the unmodelled gyro bias and the heading/sway ambiguity.
+    gyro_noise_density_rad_s_rthz: float = 0.2 * math.sqrt(0.02)
+    # Random walk of position: unmodelled motion (currents, slip); 0.02 m per sample at 50 Hz.
+    position_noise_density_m_rthz: float = 0.02 / math.sqrt(0.02)
+    # Measurement (eqs. 3, 13). The sonar's own noise; larger than Table 1's 0.2 m by default
+    # because the paper's filter has no map-error model: sigma_w must then absorb the bilinear-
+    # interpolation error of the map, its survey error and the footprint on a slope (MBARI TRN
+    # adds 1 m^2 of map variance for the same reason). With map_sigma_m > 0 this is the sonar
+    # alone and the map's error is modelled below.
     sonar_sigma_m: float = 0.5
+    # The map's vertical error (1 sigma, metres) and its correlation length along the seafloor.
+    # Consecutive pings over the same error patch are one piece of evidence, not many: with a
+    # length, every particle carries its own estimate of the map's error where it is (a
+    # Gauss-Markov state along the track, see ParticleFilter._ping_variance_m2), so a survey
+    # error does not masquerade as position information; without one (0) the error is white and
+    # adds map_sigma^2 to every ping (MBARI TRN's model). 0 sigma = a perfect map (the paper).
+    map_sigma_m: float = 0.0
+    map_error_length_m: float = 0.0
+    # Radius of the sonar's footprint on the seafloor: on a slope g the footprint averages depths
+    # over +-g*footprint (evaluated at the cloud's mean, where the map's gradient is looked up).
+    footprint_m: float = 0.0
+    # Compass (beyond the paper, whose filter predicts from the IMU only): 1-sigma of the
+    # magnetic heading the vehicle's AHRS gives underwater, fused as a heading likelihood on
+    # every frame that carries one. Without it the heading random-walks with the gyro (Table 1:
+    # 0.8 deg/sqrt(s)) and the cloud grows by tens of metres a minute over flat floor. 0 = off.
+    compass_sigma_rad: float = 0.0
     # Per-ping log-likelihood floor: a particle off the map or over a no-data cell (NaN lookup)
     # gets this, as does any particle whose innovation is worse than sqrt(-2 floor) sigma_w
     # (10 sigma_w for -50). Finite, so such particles die at the next resampling instead of
@@ -171,8 +203,19 @@ class ParticleFilterParams:
     estimate_imu_bias: bool = False
     init_sigma_accel_bias_m_s2: float = 0.015
     init_sigma_gyro_bias_rad_s: float = 0.015
-    accel_bias_walk_m_s2: float = 2e-5  # per sample
-    gyro_bias_walk_rad_s: float = 2e-5  # per sample
+    # Bias instability as random walks of the biases (densities, per sqrt(s)): 2e-5 per sample
+    # at 50 Hz.
+    accel_bias_walk_m_s2_rts: float = 2e-5 / math.sqrt(0.02)
+    gyro_bias_walk_rad_s_rts: float = 2e-5 / math.sqrt(0.02)
+    # Divergence test (Bar-Shalom, Li, Kirubarajan, ch. 5): the normalised innovation squared of
+    # each ping, e = nu^2 / S (nu = measured minus the cloud's mean predicted range, S = the
+    # ping's untempered variance + the cloud's variance of the predicted range), averaged over
+    # the last nis_window_s seconds; the filter is flagged "diverged" when the mean exceeds the
+    # chi-square quantile nis_quantile with as many degrees of freedom as independent map
+    # patches in the window (>= 1). 0 = off.
+    nis_window_s: float = 10.0
+    nis_quantile: float = 0.999
+    nis_min_pings: int = 10  # no verdict from fewer pings in the window
     dtype: str = "float64"  # or "float32" (halves memory; the random stream is the same)
     # "numpy": the reference implementation in this module; "fast": fused numba kernels (same
     # model, same parameters, its own counter-based noise stream seeded from the rng); "auto":
@@ -191,19 +234,28 @@ class ParticleFilterParams:
             "init_sigma_theta_rad",
             "init_sigma_u_m_s",
             "init_sigma_v_m_s",
-            "accel_noise_m_s2",
-            "gyro_noise_rad_s",
-            "position_noise_m",
+            "accel_noise_density_m_s2_rthz",
+            "gyro_noise_density_rad_s_rthz",
+            "position_noise_density_m_rthz",
+            "map_sigma_m",
+            "map_error_length_m",
+            "footprint_m",
+            "nis_window_s",
+            "compass_sigma_rad",
             "roughening_k",
             "min_ess_fraction",
             "init_sigma_accel_bias_m_s2",
             "init_sigma_gyro_bias_rad_s",
-            "accel_bias_walk_m_s2",
-            "gyro_bias_walk_rad_s",
+            "accel_bias_walk_m_s2_rts",
+            "gyro_bias_walk_rad_s_rts",
         ):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+        if not (0.5 < self.nis_quantile < 1):
+            raise ValueError(f"nis_quantile must be in (0.5, 1), got {self.nis_quantile!r}")
+        if isinstance(self.nis_min_pings, bool) or not isinstance(self.nis_min_pings, int) or self.nis_min_pings < 1:
+            raise ValueError(f"nis_min_pings must be an integer >= 1, got {self.nis_min_pings!r}")
         for name in ("sonar_sigma_m", "not_localised_spread_m"):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and math.isfinite(value) and value > 0):
@@ -249,6 +301,10 @@ class NavEstimate:
     spread_m: float  # 2 * sqrt(largest eigenvalue of covariance_en_m2)
     localised: bool
     samples_since_resample: int
+    # Innovation test (ParticleFilterParams.nis_window_s): the window mean of the normalised
+    # innovation squared (NaN until enough pings) and whether it says the filter has diverged.
+    nis_mean: float = math.nan
+    diverged: bool = False
     # Estimated IMU biases (0 when the filter does not estimate them).
     accel_bias_u_m_s2: float = 0.0
     accel_bias_v_m_s2: float = 0.0
@@ -286,7 +342,17 @@ class ParticleFilter:
         self._dtype = np.dtype(_DTYPES[params.dtype])
         self._resample = get_scheme(params.scheme)
         m = params.n_particles
+        self._has_imu_bias = params.estimate_imu_bias
         self._dim = len(STATE_NAMES) if params.estimate_imu_bias else _NAV_DIM
+        # Map-error state (map_sigma_m > 0 with a correlation length): one more row, each
+        # particle's estimate of the map's error where it is, Rao-Blackwellised (below).
+        self._mb_row = -1
+        if params.map_sigma_m > 0 and params.map_error_length_m > 0:
+            self._mb_row = self._dim
+            self._dim += 2  # b and its derivative along the track
+        self._mb_cov = self._map_error_prior()  # common 2x2 covariance of every particle's (b, b')
+        self._mb_step = (np.eye(2), np.zeros(2))  # (transition, gain) of the current ping
+        self._distance_at_ping_m = 0.0
         self._x = np.empty((self._dim, m), dtype=self._dtype)
         self._log_w = np.zeros(m, dtype=np.float64)
         self._backend = _resolve_backend(params)
@@ -309,7 +375,18 @@ class ParticleFilter:
         self._samples_since_resample = 0
         self._ess_collapsed = False
         self._n_resamples = 0
+        self._n_respreads = 0
         self._was_localised = True
+        self._last_dt_s = 0.1  # until the first predict
+        self._ping_var_m2 = (params.sonar_sigma_m**2, params.sonar_sigma_m**2)
+        # NIS test: (time, e, distance) of the pings of the last nis_window_s, on a fixed
+        # stride subsample of the cloud (a few hundred particles estimate a mean and a variance
+        # of the predicted range well enough, at a fraction of the cost of all of them).
+        self._nis: deque[tuple[float, float, float]] = deque()
+        self._nis_idx = np.arange(0, m, max(1, m // 512))
+        self._t_nis_s = 0.0
+        self._dt_since_ping_s = 0.0
+        self._distance_m = 0.0
         self.reset(
             initial_east_m,
             initial_north_m,
@@ -371,6 +448,7 @@ class ParticleFilter:
         v_m_s: float = 0.0,
         sigma_east_m: float | None = None,
         sigma_north_m: float | None = None,
+        sigma_theta_rad: float | None = None,
         accel_bias_m_s2: tuple[float, float] = (0.0, 0.0),
         gyro_bias_rad_s: float = 0.0,
         sigma_accel_bias_m_s2: float | None = None,
@@ -399,15 +477,19 @@ class ParticleFilter:
         sigmas = [
             p.init_sigma_east_m if sigma_east_m is None else sigma_east_m,
             p.init_sigma_north_m if sigma_north_m is None else sigma_north_m,
-            p.init_sigma_theta_rad,
+            p.init_sigma_theta_rad if sigma_theta_rad is None else sigma_theta_rad,
             p.init_sigma_u_m_s,
             p.init_sigma_v_m_s,
         ]
-        for name, sigma in (("sigma_east_m", sigmas[EAST]), ("sigma_north_m", sigmas[NORTH])):
+        for name, sigma in (
+            ("sigma_east_m", sigmas[EAST]),
+            ("sigma_north_m", sigmas[NORTH]),
+            ("sigma_theta_rad", sigmas[THETA]),
+        ):
             if not (math.isfinite(sigma) and sigma >= 0):
                 raise ValueError(f"reset: {name} must be finite and >= 0, got {sigma!r}")
         mean_list = [east_m, north_m, float(_wrap_angle(theta_rad)), u_m_s, v_m_s]
-        if self._dim > _NAV_DIM:
+        if self._has_imu_bias:
             biases = (float(accel_bias_m_s2[0]), float(accel_bias_m_s2[1]), float(gyro_bias_rad_s))
             if not all(math.isfinite(b) for b in biases):
                 raise ValueError(f"reset: biases must be finite, got {biases!r}")
@@ -417,6 +499,9 @@ class ParticleFilter:
             if not (math.isfinite(sa) and sa >= 0 and math.isfinite(sg) and sg >= 0):
                 raise ValueError(f"reset: bias sigmas must be finite and >= 0, got {sa!r}, {sg!r}")
             sigmas += [sa, sa, sg]
+        if self._mb_row >= 0:
+            mean_list += [0.0, 0.0]  # no map error known yet; its variance is the common one
+            sigmas += [0.0, 0.0]
         # Drawn in float64 whatever the storage dtype, so float32 and float64 filters given the
         # same seed consume the same random numbers; row by row in chunks, which is the same
         # stream as one [D, M] draw (numpy fills it in C order) without [D, M] temporaries.
@@ -436,6 +521,9 @@ class ParticleFilter:
         self._ess_collapsed = False
         self._n_resamples = 0
         self._was_localised = True
+        self._nis.clear()
+        self._mb_cov = self._map_error_prior()
+        self._distance_at_ping_m = self._distance_m
         logger.debug(
             "particle filter reset at east=%.2f north=%.2f theta=%.3f (M=%d)",
             east_m,
@@ -456,6 +544,7 @@ class ParticleFilter:
         order of eqs. 10-11) unless ``use_updated_velocity``.
         """
         self._check_predict_inputs(accel_u_m_s2, accel_v_m_s2, gyro_r_rad_s, dt_s)
+        self._last_dt_s = dt_s
         if self._kernels is not None:
             self._fast_step((accel_u_m_s2, accel_v_m_s2, gyro_r_rad_s), dt_s, None)
             return
@@ -470,9 +559,10 @@ class ParticleFilter:
         x[NORTH] += dt_s * (u * sin_t + v * cos_t)
         if not p.use_updated_velocity:
             self._integrate_velocity(accel_u_m_s2, accel_v_m_s2, gyro_r_rad_s, dt_s)
-        if p.position_noise_m > 0:
+        step_pos_m = p.position_noise_density_m_rthz * math.sqrt(dt_s)
+        if step_pos_m > 0:
             noise = self._rng.standard_normal((2, self.n_particles))
-            noise *= p.position_noise_m
+            noise *= step_pos_m
             x[EAST:NORTH + 1] += noise
 
     @staticmethod
@@ -493,27 +583,31 @@ class ParticleFilter:
         """Velocities and heading: measured rate plus each particle's own noise, times dt."""
         p = self._params
         x = self._x
-        if self._dim > _NAV_DIM:
+        if self._has_imu_bias:
             # Each particle corrects the readings with its own bias hypothesis.
             x[U] += dt_s * (accel_u_m_s2 - x[BIAS_AU])
             x[V] += dt_s * (accel_v_m_s2 - x[BIAS_AV])
             x[THETA] += dt_s * (gyro_r_rad_s - x[BIAS_G])
-            if p.accel_bias_walk_m_s2 > 0:
-                x[BIAS_AU:BIAS_AV + 1] += p.accel_bias_walk_m_s2 * self._rng.standard_normal((2, self.n_particles))
-            if p.gyro_bias_walk_rad_s > 0:
-                x[BIAS_G] += p.gyro_bias_walk_rad_s * self._rng.standard_normal(self.n_particles)
+            walk_a = p.accel_bias_walk_m_s2_rts * math.sqrt(dt_s)
+            walk_g = p.gyro_bias_walk_rad_s_rts * math.sqrt(dt_s)
+            if walk_a > 0:
+                x[BIAS_AU:BIAS_AV + 1] += walk_a * self._rng.standard_normal((2, self.n_particles))
+            if walk_g > 0:
+                x[BIAS_G] += walk_g * self._rng.standard_normal(self.n_particles)
         else:
             x[U] += dt_s * accel_u_m_s2
             x[V] += dt_s * accel_v_m_s2
             x[THETA] += dt_s * gyro_r_rad_s
         # Noise rows are drawn only for non-zero sigmas (a zero sigma is an exact model), and
         # always in float64 so that the stream does not depend on the storage dtype.
-        if p.accel_noise_m_s2 > 0:
+        # Velocity and heading increments of white rate noise: density * sqrt(dt).
+        rt_dt = math.sqrt(dt_s)
+        if p.accel_noise_density_m_s2_rthz > 0:
             noise = self._rng.standard_normal((2, self.n_particles))
-            noise *= dt_s * p.accel_noise_m_s2
+            noise *= rt_dt * p.accel_noise_density_m_s2_rthz
             x[U:V + 1] += noise
-        if p.gyro_noise_rad_s > 0:
-            x[THETA] += (dt_s * p.gyro_noise_rad_s) * self._rng.standard_normal(self.n_particles)
+        if p.gyro_noise_density_rad_s_rthz > 0:
+            x[THETA] += (rt_dt * p.gyro_noise_density_rad_s_rthz) * self._rng.standard_normal(self.n_particles)
 
     def update(self, sonar_range_m: float, vehicle_depth_m: float) -> bool:
         """Weight the particles by one sonar range (eqs. 3 and 13, in the log domain).
@@ -522,22 +616,213 @@ class ParticleFilter:
         """
         if not (math.isfinite(sonar_range_m) and math.isfinite(vehicle_depth_m)):
             return False
+        self._ping_var_m2 = self._ping_variance_m2()
         if self._kernels is not None:
             self._fast_step(None, 0.0, (sonar_range_m, vehicle_depth_m))
+            self._after_ping(sonar_range_m, vehicle_depth_m)
             return True
         p = self._params
         expected_range_m = self._map.depth_at(self._x[EAST], self._x[NORTH])
         expected_range_m -= vehicle_depth_m
         innovation = expected_range_m - sonar_range_m
+        if self._mb_row >= 0:
+            phi, gain = self._mb_step
+            r = self._mb_row
+            b0 = self._x[r].copy()
+            c0 = self._x[r + 1]
+            self._x[r] = phi[0, 0] * b0 + phi[0, 1] * c0
+            self._x[r + 1] = phi[1, 0] * b0 + phi[1, 1] * c0
+            innovation += self._x[r]
+            step = np.where(np.isfinite(innovation), innovation, 0.0)
+            self._x[r] -= gain[0] * step
+            self._x[r + 1] -= gain[1] * step
         log_lik = innovation * innovation
-        log_lik *= -0.5 / (p.sonar_sigma_m * p.sonar_sigma_m)
+        log_lik *= -0.5 / self._ping_var_m2[0]
         # fmax maps NaN (off the map / no data) to the floor as well as capping outliers.
         np.fmax(log_lik, p.log_likelihood_floor, out=log_lik)
         self._log_w += log_lik
         # Subtracting the maximum keeps the best particle at 0: no drift towards -inf, and the
         # normalisation constant of eq. 3 is irrelevant anyway.
         self._log_w -= self._log_w.max()
+        self._after_ping(sonar_range_m, vehicle_depth_m)
         return True
+
+    def update_heading(self, compass_theta_rad: float) -> bool:
+        """Weight the particles by a compass heading (from east, counter-clockwise).
+
+        Returns False (and changes nothing) without a reading or with compass_sigma_rad = 0.
+        """
+        sigma = self._params.compass_sigma_rad
+        if sigma <= 0 or not math.isfinite(compass_theta_rad):
+            return False
+        self._normalise_log_w()
+        dtheta = _wrap_angle(self._x[THETA] - compass_theta_rad)
+        log_lik = dtheta * dtheta
+        log_lik *= -0.5 / (sigma * sigma)
+        np.fmax(log_lik, self._params.log_likelihood_floor, out=log_lik)
+        self._log_w += log_lik
+        self._log_w -= self._log_w.max()
+        self._wcache = None
+        return True
+
+    def _step_sigmas(self, dt_s: float) -> tuple[float, float, float, float, float]:
+        """The densities as the kernels apply them per sample: (accel, gyro) sigmas that are
+        multiplied by dt, then the position and bias-walk steps (density * sqrt(dt))."""
+        p = self._params
+        rt = math.sqrt(dt_s)
+        return (
+            p.accel_noise_density_m_s2_rthz / rt,
+            p.gyro_noise_density_rad_s_rthz / rt,
+            p.position_noise_density_m_rthz * rt,
+            p.accel_bias_walk_m_s2_rts * rt,
+            p.gyro_bias_walk_rad_s_rts * rt,
+        )
+
+    def _ping_variance_m2(self) -> tuple[float, float]:
+        """(variance of this ping in the likelihood, its variance for the NIS test); also sets
+        the map-error state's (phi, gain) for this ping.
+
+        Measurement z = m(x) + b(x) - depth + n: the map's error b where the particle is, plus
+        the sonar's white noise n (sigma_s, and the footprint on a slope: (slope * footprint)^2).
+        Without a correlation length b is white too and simply adds map_sigma^2. With one, b is
+        a Gauss-Markov process along the track (correlation exp(-s / L) over the distance s
+        flown), so pings over the same error patch are one piece of evidence, not many, and the
+        filter keeps each particle's estimate of b (a scalar Kalman filter per particle): the
+        prior variance P is the same for every particle (it depends only on the distance
+        flown), so P, the gain and the likelihood's variance P + sigma_s^2 are scalars, and only
+        the means differ. This is the Rao-Blackwellised map-error state; MBARI's TRN instead
+        adds a fixed map variance to every ping (Meduna, Rock, McEwen 2008), which treats
+        consecutive pings over the same error as independent and makes the filter overconfident.
+        """
+        p = self._params
+        sonar2 = p.sonar_sigma_m * p.sonar_sigma_m
+        if p.footprint_m > 0:
+            x = self._x
+            slope = self._slope_at(float(x[EAST].mean()), float(x[NORTH].mean()))
+            sonar2 += (slope * p.footprint_m) ** 2
+        map2 = p.map_sigma_m * p.map_sigma_m
+        if self._mb_row < 0:
+            return sonar2 + map2, sonar2 + map2
+        ds = max(self._distance_m - self._distance_at_ping_m, 0.0)
+        self._distance_at_ping_m = self._distance_m
+        phi, q = self._map_error_transition(ds)
+        prior = phi @ self._mb_cov @ phi.T + q
+        total = float(prior[0, 0]) + sonar2
+        gain = prior[:, 0] / total
+        self._mb_cov = prior - np.outer(gain, gain) * total
+        self._mb_step = (phi, gain)
+        return total, total
+
+    def _map_error_prior(self) -> np.ndarray:
+        """Stationary covariance of (b, db/ds): diag(sigma^2, sigma^2 / L^2)."""
+        p = self._params
+        var = p.map_sigma_m**2
+        length = p.map_error_length_m if p.map_error_length_m > 0 else 1.0
+        return np.diag([var, var / (length * length)])
+
+    def _map_error_transition(self, ds_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(Phi, Q) of the map error over ``ds_m`` of track.
+
+        A second-order Gauss-Markov process (critically damped): correlation
+        (1 + s/L) exp(-s/L), which like a survey's smooth error field is differentiable, so it
+        cannot follow the terrain's small-scale relief (a first-order one, exp(-s/L), has rough
+        increments and absorbed the terrain signal within a metre in trials). Its curvature at
+        0 matches a Gaussian correlation exp(-s^2 / (2 L^2)) of the same L.
+        """
+        length = self._params.map_error_length_m
+        a = ds_m / length
+        e = math.exp(-a)
+        phi = e * np.array([[1.0 + a, ds_m], [-a / length, 1.0 - a]])
+        p_inf = self._map_error_prior()
+        return phi, p_inf - phi @ p_inf @ phi.T
+
+    def _slope_at(self, east_m: float, north_m: float) -> float:
+        """|grad depth| of the map at a point (central differences over one cell; 0 off the map)."""
+        h = self._map.cell_m
+        d = self._map.depth_at(
+            np.array([east_m + h, east_m - h, east_m, east_m]), np.array([north_m, north_m, north_m + h, north_m - h])
+        )
+        if not np.isfinite(d).all():
+            return 0.0
+        return math.hypot(float(d[0] - d[1]), float(d[2] - d[3])) / (2.0 * h)
+
+    # --- divergence -------------------------------------------------------------------------
+    def _after_ping(self, sonar_range_m: float, vehicle_depth_m: float) -> None:
+        """Normalised innovation squared of this ping over a subsample of the cloud (NIS test)."""
+        p = self._params
+        if p.nis_window_s <= 0:
+            return
+        m = self.n_particles
+        idx = self._nis_idx
+        self._normalise_log_w()
+        self._wcache = None
+        w = np.exp(self._log_w[idx])
+        pred = self._map.depth_at(self._x[EAST, idx], self._x[NORTH, idx]) - vehicle_depth_m
+        ok = np.isfinite(pred)
+        self._t_nis_s += self._dt_since_ping_s
+        self._dt_since_ping_s = 0.0
+        if not ok.any():
+            e = math.inf  # the whole cloud is off the map or over holes: nothing predicts the ping
+        else:
+            w = w[ok] / w[ok].sum()
+            mean = float(w @ pred[ok])
+            var = float(w @ (pred[ok] - mean) ** 2)
+            e = (sonar_range_m - mean) ** 2 / (self._ping_var_m2[1] + var)
+        self._nis.append((self._t_nis_s, e, self._distance_m))
+        horizon = self._t_nis_s - p.nis_window_s
+        while self._nis and self._nis[0][0] < horizon:
+            self._nis.popleft()
+        del m
+
+    def nis_status(self) -> tuple[float, float, int]:
+        """(window mean of the NIS, its threshold, pings in the window); mean NaN when too few."""
+        p = self._params
+        n = len(self._nis)
+        if p.nis_window_s <= 0 or n < p.nis_min_pings:
+            return math.nan, math.inf, n
+        vals = np.fromiter((e for _, e, _ in self._nis), float, n)
+        mean = float(vals.mean())
+        span_m = self._nis[-1][2] - self._nis[0][2]
+        dof = 1
+        if p.map_error_length_m > 0:
+            dof = max(1, int(span_m / p.map_error_length_m))
+        else:
+            dof = n
+        return mean, _chi2_mean_threshold(dof, p.nis_quantile), n
+
+    @property
+    def diverged(self) -> bool:
+        """The innovation test says the cloud does not explain the pings (see nis_status)."""
+        mean, threshold, _ = self.nis_status()
+        return bool(mean > threshold)
+
+    def respread(self, sigma_m: float, *, sigma_theta_rad: float | None = None) -> None:
+        """Recovery from a divergence: draw the cloud anew around its current estimate with a
+        position spread ``sigma_m`` (and a wider heading), keeping the speed and bias estimates.
+
+        The current mean is the last trustworthy estimate carried forward by the filter's own
+        dead reckoning and updates; the spread is what the caller knows the error can be.
+        """
+        est = self.estimate()
+        p = self._params
+        th_sigma = max(p.init_sigma_theta_rad, est.theta_sigma_rad) if sigma_theta_rad is None else sigma_theta_rad
+        self.reset(
+            est.east_m,
+            est.north_m,
+            est.theta_rad,
+            u_m_s=est.u_m_s,
+            v_m_s=est.v_m_s,
+            sigma_east_m=sigma_m,
+            sigma_north_m=sigma_m,
+            sigma_theta_rad=th_sigma,
+            accel_bias_m_s2=(est.accel_bias_u_m_s2, est.accel_bias_v_m_s2),
+            gyro_bias_rad_s=est.gyro_bias_rad_s,
+        )
+        self._n_respreads += 1
+
+    @property
+    def n_respreads(self) -> int:
+        return self._n_respreads
 
     def _fast_step(self, readings, dt_s: float, sonar) -> None:
         """Fast backend: predict (readings given) and/or update (sonar given) in one kernel."""
@@ -550,25 +835,20 @@ class ParticleFilter:
             self._x,
             self._log_w,
             key,
-            bias=self._dim > _NAV_DIM,
+            bias=self._has_imu_bias,
             predict=predict,
             update=update,
             updated=p.use_updated_velocity,
             dt=dt_s,
             readings=readings if predict else (0.0, 0.0, 0.0),
-            sigmas=(
-                p.accel_noise_m_s2,
-                p.gyro_noise_rad_s,
-                p.position_noise_m,
-                p.accel_bias_walk_m_s2,
-                p.gyro_bias_walk_rad_s,
-            ),
+            sigmas=self._step_sigmas(dt_s) if predict else (0.0, 0.0, 0.0, 0.0, 0.0),
             depth=self._depth_flat,
             geometry=self._geometry,
             shift=self._lw_shift,
             offset_m=depth_m,
             sonar_m=sonar_m,
-            half_inv_var=0.5 / (p.sonar_sigma_m * p.sonar_sigma_m),
+            half_inv_var=0.5 / self._ping_var_m2[0],
+            map_error=(self._mb_row, *self._mb_step),
             floor=p.log_likelihood_floor,
         )
         if update:
@@ -661,7 +941,7 @@ class ParticleFilter:
         sigma = self._params.roughening_k * spread * m ** (-1.0 / self._dim)
         self._x += sigma[:, None] * self._rng.standard_normal((self._dim, m))
 
-    def step(self, sample: SensorSample, dt_s: float) -> bool:
+    def step(self, sample: SensorSample, dt_s: float, *, compass_theta_rad: float = math.nan) -> bool:
         """predict + update + maybe_resample for one sensor sample; True if it resampled.
 
         Every sample counts towards ``resample_period``, with or without a sonar return.
@@ -670,13 +950,21 @@ class ParticleFilter:
         the sonar range taken there. A GPS fix in the sample is not used here: the caller
         re-initialises with :meth:`reset` (it owns the map's georeference and the policy).
         """
+        self._dt_since_ping_s += dt_s
+        if self._params.map_error_length_m > 0 or self._params.nis_window_s > 0:
+            # Distance flown by the cloud's (unweighted) mean speed: counts independent map patches.
+            self._distance_m += dt_s * math.hypot(float(self._x[U].mean()), float(self._x[V].mean()))
         if self._kernels is not None and math.isfinite(sample.sonar_range_m) and math.isfinite(sample.depth_m):
             self._check_predict_inputs(sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s, dt_s)
             readings = (sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s)
+            self._last_dt_s = dt_s
+            self._ping_var_m2 = self._ping_variance_m2()
             self._fast_step(readings, dt_s, (sample.sonar_range_m, sample.depth_m))  # one pass
+            self._after_ping(sample.sonar_range_m, sample.depth_m)
         else:
             self.predict(sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s, dt_s)
             self.update(sample.sonar_range_m, sample.depth_m)
+        self.update_heading(compass_theta_rad)
         self._samples_since_resample += 1
         return self.maybe_resample()
 
@@ -705,7 +993,7 @@ class ParticleFilter:
         var_n = float((w * dn) @ dn)
         ess = float(1.0 / (w @ w))
         biases = {}
-        if self._dim > _NAV_DIM:
+        if self._has_imu_bias:
             biases = dict(
                 accel_bias_u_m_s2=float(w @ x[BIAS_AU]),
                 accel_bias_v_m_s2=float(w @ x[BIAS_AV]),
@@ -719,12 +1007,13 @@ class ParticleFilter:
         sums, central = self._kernels.estimate_moments(self._x, w)
         d = self._dim
         total = sums[0]
+        imu_bias = self._has_imu_bias
         mean = sums[2 : 2 + d] / total
         theta = math.atan2(float(sums[2 + d]), float(sums[3 + d]))
         var_e, cov_en, var_n, dtheta2 = central(float(mean[EAST]), float(mean[NORTH]), theta) / total
         ess = float(total * total / sums[1])
         biases = {}
-        if d > _NAV_DIM:
+        if imu_bias:
             biases = dict(
                 accel_bias_u_m_s2=float(mean[BIAS_AU]),
                 accel_bias_v_m_s2=float(mean[BIAS_AV]),
@@ -743,7 +1032,9 @@ class ParticleFilter:
         half_trace = 0.5 * (var_e + var_n)
         lam_max = half_trace + math.hypot(0.5 * (var_e - var_n), cov_en)
         spread = 2.0 * math.sqrt(max(lam_max, 0.0))
-        localised = spread <= p.not_localised_spread_m and not self._ess_collapsed
+        nis_mean, nis_threshold, _ = self.nis_status()
+        diverged = bool(nis_mean > nis_threshold)
+        localised = spread <= p.not_localised_spread_m and not self._ess_collapsed and not diverged
         if localised != self._was_localised:
             logger.debug(
                 "particle filter %s (spread %.2f m, ESS %.1f)",
@@ -766,4 +1057,6 @@ class ParticleFilter:
             spread_m=spread,
             localised=localised,
             samples_since_resample=self._samples_since_resample,
+            nis_mean=nis_mean,
+            diverged=diverged,
         )

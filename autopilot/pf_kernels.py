@@ -431,11 +431,14 @@ def _gather(kk, m, corners, depth, cols):
 
 
 @njit(nogil=True, fastmath=_FM, cache=True)
-def _loglik(wt, corners, ok, log_w, i0, m, shift, offset_m, sonar_m, half_inv_var, floor):
-    """log_w += max(-(m(x) - depth - range)^2 / (2 sigma^2), floor); NaN lookups get the floor.
+def _loglik(wt, corners, ok, log_w, i0, m, shift, offset_m, sonar_m, half_inv_var, floor, x, mb_row, me):
+    """log_w += max(-(m(x) + b - depth - range)^2 / (2 sigma^2), floor); NaN lookups get the floor.
 
     A corner without data (NaN) poisons the value only if it carries weight (depth_at's rule).
     ``shift`` is the previous step's maximum, subtracted here instead of in a separate pass.
+    With ``mb_row >= 0`` rows ``mb_row`` and ``mb_row + 1`` of x are each particle's map-error
+    estimate (b, db/ds): predicted by the transition me[0:4] (row-major 2x2), then corrected by
+    the Kalman gain me[4:6] (ParticleFilter's map-error model).
     """
     for j in range(m):
         tx = wt[0, j]
@@ -448,10 +451,19 @@ def _loglik(wt, corners, ok, log_w, i0, m, shift, offset_m, sonar_m, half_inv_va
         d += w01 * corners[1, j] if w01 > 0.0 else 0.0
         d += w10 * corners[2, j] if w10 > 0.0 else 0.0
         d += w11 * corners[3, j] if w11 > 0.0 else 0.0
+        i = _U64(i0 + j)
         inn = (d - offset_m) - sonar_m
+        if mb_row >= 0:
+            b0 = x[mb_row, i]
+            c0 = x[mb_row + 1, i]
+            b = me[0] * b0 + me[1] * c0
+            c = me[2] * b0 + me[3] * c0
+            inn += b
+            good = ok[j] and (inn == inn)
+            x[mb_row, i] = b - me[4] * inn if good else b
+            x[mb_row + 1, i] = c - me[5] * inn if good else c
         ll = -(inn * inn) * half_inv_var
         ll = ll if (ok[j] and ll >= floor) else floor  # NaN fails the comparison
-        i = _U64(i0 + j)
         log_w[i] = (log_w[i] - shift) + ll
 
 
@@ -467,7 +479,7 @@ def _max(a, lo, hi):
 @njit(nogil=True, cache=True)
 def _step_chunk(lo, hi, x, log_w, key, pairs, bias, predict, update, updated, dt, inc_u, inc_v, inc_t,
                 a_u, a_v, g, s_a, s_g, s_p, w_a, w_g, depth, rows, cols, east0, north0, cell,
-                shift, offset_m, sonar_m, half_inv_var, floor):
+                shift, offset_m, sonar_m, half_inv_var, floor, mb_row, me):
     buf = np.empty((2 * pairs, TILE), np.float32)
     kk = np.empty(TILE, np.int64)
     wt = np.empty((2, TILE), np.float64)
@@ -487,13 +499,18 @@ def _step_chunk(lo, hi, x, log_w, key, pairs, bias, predict, update, updated, dt
         if update:
             _cells(x, t0, m, kk, wt, ok, rows, cols, east0, north0, cell)
             _gather(kk, m, corners, depth, cols)
-            _loglik(wt, corners, ok, log_w, t0, m, shift, offset_m, sonar_m, half_inv_var, floor)
+            _loglik(wt, corners, ok, log_w, t0, m, shift, offset_m, sonar_m, half_inv_var, floor, x, mb_row, me)
     return _max(log_w, lo, hi) if update else 0.0
 
 
+_NO_MAP_ERROR = np.zeros(6)
+
+
 def fused_step(x, log_w, key, *, bias, predict, update, updated, dt, readings, sigmas, depth,
-               geometry, shift, offset_m, sonar_m, half_inv_var, floor):
+               geometry, shift, offset_m, sonar_m, half_inv_var, floor, map_error=None):
     """One predict and/or update over all particles; returns the new maximum log-weight.
+
+    ``map_error`` = (row, transition 2x2, gain 2) of the map-error state, or None.
 
     ``readings`` = (a_u, a_v, g) and ``sigmas`` = (accel, gyro, position, accel walk, gyro walk)
     as in ParticleFilterParams; ``geometry`` = (rows, cols, east0_m, north0_m, cell_m).
@@ -510,6 +527,9 @@ def fused_step(x, log_w, key, *, bias, predict, update, updated, dt, readings, s
         t(dt * s_acc), t(dt * s_gyr), t(s_pos), t(w_a), t(w_g),
         depth, rows, cols, float(east0), float(north0), float(cell),
         float(shift), float(offset_m), float(sonar_m), float(half_inv_var), float(floor),
+        -1 if map_error is None else int(map_error[0]),
+        _NO_MAP_ERROR if map_error is None else np.concatenate(
+            [np.ravel(map_error[1]), np.ravel(map_error[2])]).astype(x.dtype),
     )
     return max(maxima)
 

@@ -98,11 +98,7 @@ def default_scenarios() -> list[Scenario]:
         # sensors and for the filter's process noise alike. Biases do not scale.
         dt_s=1.0,
         imu=ImuNoise(accel_sigma_m_s2=0.001 * _DENSITY_SCALE_1HZ, gyro_sigma_rad_s=0.1 * _DENSITY_SCALE_1HZ),
-        filter=terrain_nav_filter_params(
-            accel_noise_m_s2=0.02 * _DENSITY_SCALE_1HZ,
-            gyro_noise_rad_s=0.1 * _DENSITY_SCALE_1HZ,
-            position_noise_m=0.02 / _DENSITY_SCALE_1HZ,
-        ),
+        filter=terrain_nav_filter_params(),  # densities: the same figures at any sample time
         time_budget_factor=2.0,
         calibration_s=60.0,
         cruise_speed_m_s=1.5,

@@ -7,6 +7,9 @@ Once the socket is bound, exactly one line goes to stdout:
 
     LAUV-SIM READY udp://127.0.0.1:<port> sysid=<n> map=<name>
 
+The vehicle measures the world (``--world-error-m``, ``--world``; :mod:`sim_vehicle.world`), not
+the map the autopilot flies with; ``--map`` stays the frame of positions and the start pose.
+
 Logs go to stderr. SIGINT / SIGTERM stop the server cleanly (exit status 0).
 The wire protocol is ``docs/sitl-protocol.md``.
 """
@@ -23,14 +26,23 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from mission.cli_types import finite as _finite, int_in as _int_in, non_negative as _non_negative, probability as _probability
+import numpy as np
+
+from mission.cli_types import (
+    finite as _finite,
+    int_in as _int_in,
+    non_negative as _non_negative,
+    positive as _positive,
+    probability as _probability,
+)
 from mission.bathymetry import BathymetryMap, MapError
 from mission.builtin_maps import SALISH_START_EN_M, TOY_START_EN_M
 from mission.maps import BUILTIN_MAPS, load_map
 from sim_vehicle.dynamics import LauvParams, LauvState
-from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig
+from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig, seed_streams
 from sim_vehicle.sensors import ImuNoise, SonarParams
 from sim_vehicle.server import BoundServer, Mode, ServerConfig, is_loopback_host, serve
+from sim_vehicle.world import WorldParams, load_world, make_world, world_difference_m
 
 from telemetry.options import DEFAULT_ENDPOINT, ZenohOptions, add_zenoh_arguments, options_or_exit
 from telemetry.publisher import TelemetryConnectError, TelemetryPublisher
@@ -67,6 +79,8 @@ class CliConfig:
     imu: ImuNoise
     current_east_m_s: float
     current_north_m_s: float
+    world: WorldParams  # the error field added to the map to make the world
+    world_spec: str | None  # --world: a grid that is the world instead
     server: ServerConfig
     log_level: str
 
@@ -112,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sysid", type=_int_in(1, 255), default=1, metavar="N",
                    help="MAVLink system id the simulator sends with (component 200, IMU) (default 1)")
     p.add_argument("--seed", type=_int_in(0, 2**63 - 1), default=0, metavar="N",
-                   help="random seed of every sensor noise stream (default 0)")
+                   help="random seed of every sensor noise stream and of the world's error field (default 0)")
     p.add_argument("--dt", type=_dt_usec, default=100_000, metavar="SECONDS",
                    help="physics step / sample time, a whole number of microseconds (default 0.1)")
     g = p.add_argument_group("start pose")
@@ -144,6 +158,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra gyro bias, on top of Table 1 (default 0)")
     g.add_argument("--current-east", type=_finite, default=0.0, metavar="M_S", help="water current east (default 0)")
     g.add_argument("--current-north", type=_finite, default=0.0, metavar="M_S", help="water current north (default 0)")
+    g = p.add_argument_group(
+        "the world (the simulator's own seafloor; the autopilot only has --map)",
+        description="By default the sonar measures the map itself, which makes terrain navigation look perfect.",
+    )
+    g.add_argument("--world-error-m", type=_non_negative, default=0.0, metavar="SIGMA",
+                   help="std of a smooth Gaussian error field added to the map to make the seafloor the "
+                        "vehicle measures, seeded from --seed (default 0 = the map itself)")
+    g.add_argument("--world-error-length-m", type=_positive, default=None, metavar="L",
+                   help="correlation length of that field, exp(-r^2 / (2 L^2)) (default: 2 map cells)")
+    g.add_argument("--world", default=None, metavar="NAME|FILE",
+                   help="another grid (e.g. a finer survey of the same area) as the seafloor; it must cover "
+                        "at least half of the map")
     p.add_argument("--no-truth", dest="truth", action="store_false",
                    help="do not send HIL_STATE_QUATERNION (ground truth)")
     p.add_argument("--log-level", default="INFO", type=str.upper,
@@ -184,6 +210,14 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         )
     except ValueError as exc:
         parser.error(f"argument --listen/--speedup: {exc}")
+    if a.world is not None and a.world_error_m > 0:
+        parser.error("argument --world: not allowed with --world-error-m > 0 (the loaded grid is the world)")
+    if a.world is not None and a.world_error_length_m is not None:
+        parser.error("argument --world: not allowed with --world-error-length-m (it shapes --world-error-m)")
+    try:
+        world = WorldParams(error_sigma_m=a.world_error_m, error_length_m=a.world_error_length_m)
+    except ValueError as exc:
+        parser.error(f"argument --world-error-m/--world-error-length-m: {exc}")
     zenoh_options = options_or_exit(parser, a)
     return CliConfig(
         zenoh=zenoh_options,
@@ -200,6 +234,8 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         imu=imu,
         current_east_m_s=a.current_east,
         current_north_m_s=a.current_north,
+        world=world,
+        world_spec=a.world,
         server=server,
         log_level=a.log_level,
     )
@@ -220,7 +256,27 @@ def default_start_en_m(bathymetry: BathymetryMap, map_spec: str) -> tuple[float,
     return (0.5 * (e0 + e1), 0.5 * (n0 + n1))
 
 
-def sim_config(cli: CliConfig, bathymetry: BathymetryMap) -> SimConfig:
+def build_world(cli: CliConfig, bathymetry: BathymetryMap) -> BathymetryMap | None:
+    """The seafloor the vehicle measures: ``--world``, the map plus ``--world-error-m``, or None
+    (the map itself). Raises MapError for a ``--world`` grid that cannot be used, ValueError for
+    an error field that cannot be made on this map."""
+    if cli.world_spec is not None:
+        world = load_world(cli.world_spec, bathymetry)
+    elif cli.world.error_sigma_m > 0:
+        # Its own child of the seed, so a different world leaves the sensor noise unchanged.
+        world = make_world(bathymetry, cli.world, np.random.default_rng(seed_streams(cli.seed).world))
+    else:
+        log.info("world: the map itself (no --world-error-m or --world): the sonar measures the autopilot's map")
+        return None
+    diff = world_difference_m(world, bathymetry)
+    log.info(
+        "world %s: %dx%d cells of %g m, differs from map %s by rms %.3g m, max %.3g m (%d nodes)",
+        world.name, *world.shape, world.cell_m, bathymetry.name, diff["rms_m"], diff["max_m"], diff["nodes"],
+    )
+    return world
+
+
+def sim_config(cli: CliConfig, bathymetry: BathymetryMap, world: BathymetryMap | None = None) -> SimConfig:
     if cli.start_east_m is None or cli.start_north_m is None:
         east, north = default_start_en_m(bathymetry, cli.map_spec)
     else:
@@ -231,6 +287,7 @@ def sim_config(cli: CliConfig, bathymetry: BathymetryMap) -> SimConfig:
     )
     return SimConfig(
         bathymetry=bathymetry,
+        world=world,
         initial_state=state,
         dt_usec=cli.dt_usec,
         seed=cli.seed,
@@ -253,9 +310,10 @@ def main(sim: SimConfig, server: ServerConfig, telemetry: TelemetryPublisher | N
         print(f"LAUV-SIM READY {bound.url} sysid={sim.sysid} map={map_name}", flush=True)
         st = sim.initial_state
         log.info(
-            "serving %s on %s: start (%.1f, %.1f) m, heading %.1f deg from north, depth %.1f m, dt %.6g s, %s",
-            map_name, bound.url, st.east_m, st.north_m, math.degrees(math.pi / 2 - st.theta_rad) % 360.0,
-            st.depth_m, sim.dt_s, server.mode.value,
+            "serving %s (seafloor %s) on %s: start (%.1f, %.1f) m, heading %.1f deg from north, depth %.1f m, "
+            "dt %.6g s, %s",
+            map_name, sim.seafloor.name, bound.url, st.east_m, st.north_m,
+            math.degrees(math.pi / 2 - st.theta_rad) % 360.0, st.depth_m, sim.dt_s, server.mode.value,
         )
 
     async def run() -> None:
@@ -281,7 +339,13 @@ def cli(argv: Sequence[str] | None = None) -> None:
     except MapError as exc:
         parser.error(f"argument --map: {exc}")
     try:
-        sim = sim_config(config, bathymetry)
+        world = build_world(config, bathymetry)
+    except MapError as exc:  # before ValueError: a MapError is one
+        parser.error(f"argument --world: {exc}")
+    except ValueError as exc:
+        parser.error(f"argument --world-error-m/--world-error-length-m: {exc}")
+    try:
+        sim = sim_config(config, bathymetry, world)
     except ValueError as exc:
         parser.error(str(exc))
     try:

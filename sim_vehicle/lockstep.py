@@ -20,6 +20,10 @@ of received packets (ArduPilot's JSBSim SITL drifted 9 s by counting, issue 1061
 Free-running mode: :meth:`LockstepMachine.latch` only records the newest command and
 :meth:`LockstepMachine.tick` steps with it, on whatever timer the I/O shell runs.
 
+The vehicle's sonar and GPS use ``SimConfig.world`` (the simulator's own
+seafloor, :mod:`sim_vehicle.world`) when one is given; ``SimConfig.bathymetry`` (the map the
+autopilot flies with) stays the frame of the truth's and the GPS's geodetic positions.
+
 No sockets and no clock here; all randomness comes from ``numpy`` generators seeded by the
 config, so the same seed and the same command sequence give byte-identical datagrams.
 """
@@ -28,7 +32,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -42,11 +46,31 @@ from sim_vehicle.vehicle import SimulatedLauv
 MAG_SIGMA_GAUSS = 0.005  # per horizontal axis: about 1.1 deg of compass noise on 0.25 G
 
 
+@dataclass(frozen=True)
+class SeedStreams:
+    """The independent random streams of one seed (children of ``SeedSequence(seed)``).
+
+    The vehicle's sensors, the compass, the t = 0 frame and the world's error field each have
+    their own, so neither the compass, nor asking for the initial frame, nor a different world
+    shifts the vehicle's sensor noise. New streams go at the END (spawn keys 0, 1, 2 must keep
+    their meaning or every seeded run changes).
+    """
+
+    vehicle: np.random.SeedSequence
+    mag: np.random.SeedSequence
+    initial: np.random.SeedSequence
+    world: np.random.SeedSequence
+
+
+def seed_streams(seed: int) -> SeedStreams:
+    return SeedStreams(*np.random.SeedSequence(seed).spawn(len(fields(SeedStreams))))
+
+
 @dataclass(frozen=True, kw_only=True)
 class SimConfig:
     """Everything that defines a simulation run (and so what a reset goes back to)."""
 
-    bathymetry: BathymetryMap = field(repr=False)
+    bathymetry: BathymetryMap = field(repr=False)  # the map: georeference of truth and GPS
     initial_state: LauvState
     dt_usec: int = 100_000
     seed: int = 0
@@ -60,10 +84,22 @@ class SimConfig:
     current_east_m_s: float = 0.0
     current_north_m_s: float = 0.0
     mag_sigma_gauss: float = MAG_SIGMA_GAUSS
+    # The true seafloor the sonar measures (a vehicle under it gets no return), in the map's
+    # frame; None = the map itself.
+    world: BathymetryMap | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.bathymetry, BathymetryMap):
             raise ValueError(f"SimConfig.bathymetry must be a BathymetryMap, got {type(self.bathymetry).__name__}")
+        if self.world is not None:
+            if not isinstance(self.world, BathymetryMap):
+                raise ValueError(f"SimConfig.world must be a BathymetryMap or None, got {type(self.world).__name__}")
+            # Positions are map-frame metres on both, so the frames must be one.
+            if self.world.georef != self.bathymetry.georef:
+                raise ValueError(
+                    f"SimConfig.world {self.world.name!r} is not in the frame of map {self.bathymetry.name!r} "
+                    "(sim_vehicle.world.load_world resamples a grid into it)"
+                )
         if not isinstance(self.initial_state, LauvState):
             raise ValueError("SimConfig.initial_state must be a LauvState")
         if isinstance(self.dt_usec, bool) or not isinstance(self.dt_usec, int) or self.dt_usec <= 0:
@@ -81,6 +117,11 @@ class SimConfig:
     @property
     def dt_s(self) -> float:
         return self.dt_usec / 1e6
+
+    @property
+    def seafloor(self) -> BathymetryMap:
+        """The seafloor the vehicle's sensors see: the world if given, else the map."""
+        return self.world if self.world is not None else self.bathymetry
 
 
 class FrameSimulator:
@@ -120,18 +161,16 @@ class FrameSimulator:
     def reset(self) -> None:
         """Back to the initial state, time 0 and the seed's random streams."""
         cfg = self._config
-        # Independent streams: the vehicle's sensors, the compass noise and the t = 0 frame, so
-        # neither the compass nor asking for the initial frame shifts the vehicle's stream.
-        vehicle_seq, mag_seq, initial_seq = np.random.SeedSequence(cfg.seed).spawn(3)
-        self._vehicle = self._make_vehicle(np.random.default_rng(vehicle_seq))
-        self._mag_rng = np.random.default_rng(mag_seq)
-        self._initial_seq = initial_seq
+        streams = seed_streams(cfg.seed)  # the world's stream is used where the world is made
+        self._vehicle = self._make_vehicle(np.random.default_rng(streams.vehicle))
+        self._mag_rng = np.random.default_rng(streams.mag)
+        self._initial_seq = streams.initial
         self._steps = 0
 
     def _make_vehicle(self, rng: np.random.Generator) -> SimulatedLauv:
         cfg = self._config
         return SimulatedLauv(
-            cfg.bathymetry,
+            cfg.seafloor,
             initial_state=cfg.initial_state,
             rng=rng,
             params=cfg.params,

@@ -111,6 +111,27 @@ class GpsParams:
             raise ValueError(f"GpsParams.surface_depth_m must be > 0, got {self.surface_depth_m!r}")
 
 
+@dataclass(frozen=True, kw_only=True)
+class CompassParams:
+    """Magnetic heading of the vehicle's AHRS: the true heading plus a bias and white noise.
+
+    1.1 deg of noise is what ``lauv-sim``'s magnetometer gives (0.005 G on a 0.25 G field).
+    """
+
+    sigma_rad: float = math.radians(1.1)
+    bias_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        _check_non_negative(self, "sigma_rad")
+
+
+def compass_theta_rad(theta_rad: float, params: CompassParams, rng: np.random.Generator) -> float:
+    """Heading from east, counter-clockwise, wrapped to [-pi, pi). One draw."""
+    value = theta_rad + params.bias_rad + params.sigma_rad * float(rng.standard_normal())
+    return math.remainder(value, 2.0 * math.pi)
+
+
 def imu_reading(
     accel_u_m_s2: float, accel_v_m_s2: float, r_rad_s: float, noise: ImuNoise, rng: np.random.Generator
 ) -> tuple[float, float, float]:

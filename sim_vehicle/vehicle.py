@@ -45,7 +45,11 @@ _TWO_PI = 2.0 * math.pi
 
 
 class SimulatedLauv:
-    """One simulated vehicle on a bathymetry map, stepped in simulation time."""
+    """One simulated vehicle on a bathymetry map, stepped in simulation time.
+
+    ``bathymetry`` is the TRUE seafloor its sonar and GPS use: give it a world
+    (:mod:`sim_vehicle.world`) rather than the autopilot's own map to avoid an inverse crime.
+    """
 
     def __init__(
         self,

@@ -112,8 +112,18 @@ def position_errors(estimates, poses) -> np.ndarray:
 
 # ESS-triggered resampling (beyond the paper): with the Table 1 IMU and 200 particles the
 # paper's fixed 130-sample period alone lets the weights collapse and the filter drift.
+# Process noise as densities: the per-sample figures these tests were tuned with at 10 Hz (0.1
+# m/s^2, 0.2 rad/s, 0.02 m, 2e-5 per sample), times sqrt(DT_S) (rates) or over it (walks).
+RT_DT = math.sqrt(DT_S)
+AT_10_HZ = dict(
+    accel_noise_density_m_s2_rthz=0.1 * RT_DT,
+    gyro_noise_density_rad_s_rthz=0.2 * RT_DT,
+    position_noise_density_m_rthz=0.02 / RT_DT,
+    accel_bias_walk_m_s2_rts=2e-5 / RT_DT,
+    gyro_bias_walk_rad_s_rts=2e-5 / RT_DT,
+)
 TRACKING_PARAMS = ParticleFilterParams(
-    init_sigma_east_m=2.0, init_sigma_north_m=2.0, ess_threshold_fraction=0.5
+    init_sigma_east_m=2.0, init_sigma_north_m=2.0, ess_threshold_fraction=0.5, **AT_10_HZ
 )
 
 
@@ -146,9 +156,9 @@ def test_flat_map_spread_grows_as_dead_reckoning_predicts():
         init_sigma_theta_rad=0.0,
         init_sigma_u_m_s=0.0,
         init_sigma_v_m_s=0.0,
-        accel_noise_m_s2=sigma_a,
-        gyro_noise_rad_s=0.0,
-        position_noise_m=0.0,
+        accel_noise_density_m_s2_rthz=sigma_a * math.sqrt(DT_S),  # sigma_a per sample
+        gyro_noise_density_rad_s_rthz=0.0,
+        position_noise_density_m_rthz=0.0,
     )
     pf = make_filter(params, flat_map(), seed=0, initial_north_m=50.0)
     rng = np.random.default_rng(1)
@@ -311,9 +321,9 @@ def test_predict_is_eq10_without_noise(use_updated_velocity):
         init_sigma_theta_rad=0.0,
         init_sigma_u_m_s=0.0,
         init_sigma_v_m_s=0.0,
-        accel_noise_m_s2=0.0,
-        gyro_noise_rad_s=0.0,
-        position_noise_m=0.0,
+        accel_noise_density_m_s2_rthz=0.0,
+        gyro_noise_density_rad_s_rthz=0.0,
+        position_noise_density_m_rthz=0.0,
         use_updated_velocity=use_updated_velocity,
     )
     pf = make_filter(
@@ -460,9 +470,13 @@ def test_defaults_are_the_papers_settings():
         ("n_particles", True),
         ("init_sigma_east_m", -1.0),
         ("init_sigma_theta_rad", math.nan),
-        ("accel_noise_m_s2", -0.1),
-        ("gyro_noise_rad_s", math.inf),
-        ("position_noise_m", -0.01),
+        ("accel_noise_density_m_s2_rthz", -0.1),
+        ("gyro_noise_density_rad_s_rthz", math.inf),
+        ("position_noise_density_m_rthz", -0.01),
+        ("map_sigma_m", -0.3),
+        ("map_error_length_m", math.nan),
+        ("nis_quantile", 1.0),
+        ("nis_min_pings", 0),
         ("sonar_sigma_m", 0.0),
         ("sonar_sigma_m", -0.5),
         ("log_likelihood_floor", 0.0),

@@ -306,3 +306,25 @@ def test_defaults_and_remote_opt_in():
     assert parse_config(["--realtime"]).server.speedup == 1.0
     assert parse_config(["--listen", "udp://[::1]:0"]).server.host == "::1"
     assert parse_config(["--listen", "udp://0.0.0.0:14560", "--allow-remote"]).server.port == 14560
+
+
+def test_world_error_changes_the_sonar_only(launch):
+    # Same seed, one simulator on the map itself and one on the map plus a 0.5 m error field: the
+    # field is drawn from its own child of the seed, so the sensor noise is the same and only the
+    # sonar (which measures the world) differs.
+    plain, perturbed = (launch("--seed", "3", "--start-depth", "5", *extra, ready=False)
+                        for extra in ((), ("--world-error-m", "0.5")))
+    for sim in (plain, perturbed):
+        sim.wait_ready()
+    assert perturbed.ready_line.endswith("map=toy")  # the autopilot's map is still the one named
+    frames = [[sim.frame(sim.exchange(c, thrust=8.0, depth=5.0)) for c in range(1, 41)] for sim in (plain, perturbed)]
+    sonar_diff = []
+    for a, b in zip(*frames):
+        assert (a.sample.accel_u_m_s2, a.sample.gyro_r_rad_s, a.sample.depth_m) == (
+            b.sample.accel_u_m_s2, b.sample.gyro_r_rad_s, b.sample.depth_m)
+        assert (a.truth.lat_deg, a.truth.lon_deg) == (b.truth.lat_deg, b.truth.lon_deg)
+        sonar_diff.append(b.sample.sonar_range_m - a.sample.sonar_range_m)
+    assert max(abs(d) for d in sonar_diff) > 0.1  # 0.5 m sigma: 40 samples along ~30 m of track
+    log = perturbed.stderr()
+    assert "world toy+world(0.5 m, 2 m)" in log and "differs from map toy by rms" in log
+    assert "world: the map itself" in plain.stderr()
