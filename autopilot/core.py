@@ -16,6 +16,7 @@ import numpy as np
 from autopilot.guidance import GuidanceOutput, GuidanceParams, WaypointFollower
 from autopilot.localizer import NavEstimate, ParticleFilter, ParticleFilterParams
 from mission.bathymetry import BathymetryMap
+from mission.flight_profile import FlightProfile
 from mission.vehicle_interface import ActuatorCommand, SensorSample
 
 
@@ -37,6 +38,42 @@ def terrain_nav_filter_params(**overrides) -> ParticleFilterParams:
     )
     settings.update(overrides)
     return ParticleFilterParams(**settings)
+
+
+def filter_params_for(profile: FlightProfile, bathymetry: BathymetryMap, **overrides) -> ParticleFilterParams:
+    """The filter the autopilot flies with on a map of this profile's kind.
+
+    ``toy`` and ``regional``: :func:`terrain_nav_filter_params` (what lauv-reproduce validated on
+    the paper's maps). ``survey`` (harbour grids, see mission.flight_profile): beyond the paper,
+    because on real seafloor its filter loses the vehicle --
+
+    - the map's survey error as a Rao-Blackwellised state of every particle (map_sigma_m, its
+      correlation length), so the reported spread covers the true error;
+    - the compass fused underwater (the gyro of Table 1 alone random-walks the heading by
+      0.8 deg/sqrt(s): hundreds of metres of cross-track error on a harbour crossing);
+    - process noise at the sensors' densities (twice Table 1's accelerometer), and bias walks
+      of a MEMS-class bias instability (1e-6 per sqrt(s)) instead of the toy's fast ones, which
+      over a 20-minute flight spread the cloud by ~100 m along the track in trials;
+    - ESS-triggered resampling (ESS < M/2, MBARI TRN uses 0.75 M) instead of the paper's fixed
+      130-sample period, and more particles (profile.particles).
+    """
+    if profile.kind != "survey":
+        return terrain_nav_filter_params(**overrides)
+    settings = dict(
+        n_particles=profile.particles,
+        resample_period=None,
+        ess_threshold_fraction=0.5,
+        accel_noise_density_m_s2_rthz=0.002 * math.sqrt(0.02),
+        accel_bias_walk_m_s2_rts=1e-6,
+        gyro_bias_walk_rad_s_rts=1e-6,
+        sonar_sigma_m=profile.sonar_sigma_m,
+        map_sigma_m=profile.map_sigma_m,
+        map_error_length_m=profile.map_error_length_m(bathymetry),
+        compass_sigma_rad=math.radians(profile.compass_sigma_deg),
+        not_localised_spread_m=max(5.0, 3.0 * bathymetry.cell_m),
+    )
+    settings.update(overrides)
+    return terrain_nav_filter_params(**settings)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,0 +1,111 @@
+"""Flight profiles: the settings a flight on a kind of map is run with, the same for ``lauv-sitl``,
+``lauv-reproduce`` and the autopilot's parameter defaults.
+
+A profile is plain numbers (both processes import :mod:`mission`; the autopilot turns the
+filter's part into its ``ParticleFilterParams`` in :func:`autopilot.core.filter_params_for`).
+
+Kinds:
+
+- ``toy``: the paper's Fig. 2 map, flown as the paper's experiment (50 Hz, perfect map, IMU-only
+  filter: its results are the reproduction's);
+- ``regional``: coarse open-sea grids (GEBCO class, the built-in Salish Sea, cells > 50 m);
+- ``survey``: harbour and survey grids (multibeam / single-beam surveys, cells <= 50 m), e.g.
+  the Leixoes maps: 10 Hz, a 2-minute rest alignment, the map's survey error modelled, the
+  compass fused underwater, and by default a simulated seafloor that differs from the map.
+
+Noise scaling. The paper's Table 1 sigmas are read as per-sample values at 50 Hz (the toy's
+rate, where the paper's numbers reproduce). The same sensor sampled every ``dt_s`` has per-sample
+sigmas scaled by sqrt(0.02 / dt_s) (an IMU averages its internal samples), which is what
+:meth:`FlightProfile.imu_noise_scale` gives and what ``lauv-sim`` applies for its ``--dt``.
+Biases do not scale.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from mission.bathymetry import BathymetryMap
+
+__all__ = ["FlightProfile", "PROFILES", "TABLE1_SAMPLE_TIME_S", "imu_noise_scale", "profile_for", "profile_kind"]
+
+TABLE1_SAMPLE_TIME_S = 0.02  # Table 1 read as per-sample sigmas at the toy's 50 Hz
+REGIONAL_MIN_CELL_M = 50.0  # file maps with coarser cells than this are "regional"
+
+
+def imu_noise_scale(dt_s: float) -> float:
+    """Factor on Table 1's per-sample sigmas for a sensor sampled every ``dt_s``."""
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
+    return math.sqrt(TABLE1_SAMPLE_TIME_S / dt_s)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightProfile:
+    kind: str
+    dt_s: float  # simulator and filter sample time
+    calibration_s: float  # rest alignment of the IMU biases before the run
+    cruise_speed_m_s: float
+    lookahead_m: float  # LOS guidance; None-like values are given per map below
+    acceptance_radius_m: float
+    goal_radius_m: float  # the truth must come this close to the goal for a run to count as reached
+    sonar_max_range_m: float
+    time_budget_factor: float  # flight-time limit = factor * planned length / speed (+ margin)
+    # The simulated seafloor for evaluation (sim_vehicle.world): error added to the map.
+    world_error_m: float
+    world_error_length_cells: float  # correlation length, in map cells
+    # The filter's part (autopilot.core.filter_params_for).
+    particles: int
+    map_sigma_m: float  # the survey's vertical error the filter assumes (0 = perfect map)
+    map_error_length_cells: float  # its correlation length, in map cells
+    compass_sigma_deg: float  # 0 = the paper's IMU-only prediction
+    sonar_sigma_m: float
+
+    def imu_noise_scale(self) -> float:
+        return imu_noise_scale(self.dt_s)
+
+    def world_error_length_m(self, bathymetry: BathymetryMap) -> float:
+        return self.world_error_length_cells * bathymetry.cell_m
+
+    def map_error_length_m(self, bathymetry: BathymetryMap) -> float:
+        return self.map_error_length_cells * bathymetry.cell_m
+
+
+PROFILES: dict[str, FlightProfile] = {
+    "toy": FlightProfile(
+        kind="toy", dt_s=0.02, calibration_s=20.0, cruise_speed_m_s=1.5, lookahead_m=5.0,
+        acceptance_radius_m=1.0, goal_radius_m=3.0, sonar_max_range_m=200.0, time_budget_factor=3.0,
+        world_error_m=0.0, world_error_length_cells=2.0,
+        particles=200, map_sigma_m=0.0, map_error_length_cells=0.0, compass_sigma_deg=0.0, sonar_sigma_m=0.5,
+    ),
+    "regional": FlightProfile(
+        kind="regional", dt_s=1.0, calibration_s=60.0, cruise_speed_m_s=1.5, lookahead_m=400.0,
+        acceptance_radius_m=300.0, goal_radius_m=1000.0, sonar_max_range_m=2000.0, time_budget_factor=2.0,
+        world_error_m=0.0, world_error_length_cells=2.0,
+        particles=200, map_sigma_m=0.0, map_error_length_cells=0.0, compass_sigma_deg=0.0, sonar_sigma_m=0.5,
+    ),
+    # Harbour surveys. 10 Hz keeps a 30-minute flight affordable; two minutes at rest bring the
+    # gyro bias residual to ~0.0013 rad/s (Table 1 at 10 Hz); 1.5 m/s is the LAUV's cruise. The
+    # survey error (0.3 m, two cells) is a multibeam harbour survey's (terrain-nav-theory.md);
+    # the compass sigma (2 deg) is above the simulated magnetometer's 1.1 deg on purpose: the
+    # autopilot's noise figures are not the simulator's.
+    "survey": FlightProfile(
+        kind="survey", dt_s=0.1, calibration_s=120.0, cruise_speed_m_s=1.5, lookahead_m=20.0,
+        acceptance_radius_m=10.0, goal_radius_m=30.0, sonar_max_range_m=200.0, time_budget_factor=2.0,
+        world_error_m=0.3, world_error_length_cells=2.0,
+        particles=5000, map_sigma_m=0.3, map_error_length_cells=2.0, compass_sigma_deg=2.0, sonar_sigma_m=0.2,
+    ),
+}
+_BUILTIN_KINDS = {"toy": "toy", "salish-sea": "regional"}
+
+
+def profile_kind(bathymetry: BathymetryMap) -> str:
+    """The profile kind of a map: built-ins by name (their ``source`` says "built-in"), files by
+    cell size."""
+    if bathymetry.source.startswith("built-in") and bathymetry.name in _BUILTIN_KINDS:
+        return _BUILTIN_KINDS[bathymetry.name]
+    return "regional" if bathymetry.cell_m > REGIONAL_MIN_CELL_M else "survey"
+
+
+def profile_for(bathymetry: BathymetryMap) -> FlightProfile:
+    return PROFILES[profile_kind(bathymetry)]
