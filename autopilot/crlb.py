@@ -97,6 +97,8 @@ class CrlbParams:
     sonar_sigma_m: float
     map_sigma_m: float = 0.0
     footprint_m: float = 0.0  # footprint radius of the beam on the floor; 0: no slope term
+    # A compass heading every sample (white, this 1-sigma); 0 = none (the paper's IMU only).
+    compass_sigma_rad: float = 0.0
     # The prior: 1-sigma uncertainties of the initial fix (0 = known exactly).
     init_sigma_east_m: float
     init_sigma_north_m: float
@@ -112,6 +114,7 @@ class CrlbParams:
             "sonar_sigma_m",
             "map_sigma_m",
             "footprint_m",
+            "compass_sigma_rad",
             "init_sigma_east_m",
             "init_sigma_north_m",
             "init_sigma_theta_rad",
@@ -305,6 +308,7 @@ def posterior_crlb(
     f_all[:, 1, 4] = dt * cos_t
     q_rate = np.diag(params.process_covariance(1.0))  # Q(dt) = dt * diag(q_rate)
 
+    compass_var = params.compass_sigma_rad**2
     p_all = np.empty((k_n, _NAV_DIM, _NAV_DIM))
     p = params.initial_covariance()
     p_all[0] = p
@@ -319,6 +323,10 @@ def posterior_crlb(
             ph = p[:, 0] * g_e[k] + p[:, 1] * g_n[k]
             s = r_m2[k] + g_e[k] * ph[0] + g_n[k] * ph[1]
             p = p - np.outer(ph, ph / s)
+        if compass_var > 0:
+            # J += e3 e3' / sigma_c^2 (the heading row): the same rank-one update on theta.
+            ph = p[:, 2].copy()
+            p = p - np.outer(ph, ph / (compass_var + ph[2]))
         if k % _SYMMETRISE_EVERY == 0:
             p = 0.5 * (p + p.T)
         p_all[k] = p

@@ -88,6 +88,10 @@ def plot_errors(groups: dict[str, list], path: Path, title: str) -> None:
         for i, r in enumerate(results):
             err = np.hypot(*(r.estimate_en_m - r.truth_en_m).T)
             ax.plot(r.time_s, err, color=c, alpha=0.35, lw=0.8, label=label if i == 0 else None)
+            if r.crlb_sigma_m is not None:
+                # The physical limit along this run's true track (posterior CRLB, 1 sigma).
+                ax.plot(r.time_s, r.crlb_sigma_m, color=c, lw=1.2, ls="--", alpha=0.8,
+                        label=f"{label}: CRLB" if i == 0 else None)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("position error [m]")
     ax.set_title(title)
@@ -97,20 +101,20 @@ def plot_errors(groups: dict[str, list], path: Path, title: str) -> None:
 
 
 def write_figures(out_dir: Path, scenarios, routes, by_scenario) -> None:
-    maps_done = set()
+    maps_done = {}
     for sc in scenarios:
         bathy = load_map(sc.map_name)
         if sc.map_name not in maps_done:
-            plot_map(bathy, out_dir / f"map_{sc.map_name}.png", sc.start_en_m, sc.goal_en_m)
-            maps_done.add(sc.map_name)
+            plot_map(bathy, out_dir / f"map_{bathy.name}.png", sc.start_en_m, sc.goal_en_m)
+            maps_done[sc.map_name] = bathy.name
         results = by_scenario[sc.name]
         first = results[min(results)]
         plot_run(bathy, routes[sc.name], first, out_dir / f"run_{sc.name}.png", f"{sc.name}, seed {min(results)}")
-    for map_name in maps_done:
+    for map_name, label in maps_done.items():
         groups = {
-            sc.planner: [by_scenario[sc.name][k] for k in sorted(by_scenario[sc.name])]
+            sc.name: [by_scenario[sc.name][k] for k in sorted(by_scenario[sc.name])]
             for sc in scenarios
             if sc.map_name == map_name
         }
-        plot_errors(groups, out_dir / f"errors_{map_name}.png", f"{map_name}: estimate error, all seeds")
+        plot_errors(groups, out_dir / f"errors_{label}.png", f"{label}: estimate error, all seeds")
     log.info("figures written to %s", out_dir)

@@ -1,10 +1,21 @@
-"""``lauv-reproduce``: the paper's four experiments (toy and real map, with and without
+"""``lauv-reproduce``: the paper's experiments (toy and real map, with and without
 localization-aware planning), over many seeds, with figures, a table and ``results.json``.
 
-Settings follow the paper's section 5.2 where it gives them (M = 200 particles, vehicle depth
-20 m, importance resampling every 130 samples, alpha = 0.3, lambda_G = 100, lambda_c = 1 read as
-a cost); the rest (sample time, speed, route, sonar range) is chosen per map and printed in the
-report. Seeds run in parallel worker processes; each run is a pure function of (scenario, seed).
+Scenarios: ``toy-*`` (paper Figs. 3-4), ``harbour-*`` (the paper's real-map experiment on the
+Leixoes harbour survey ``apdl-large.npz``, given with ``--harbour-map``: the shortest route,
+the localization-aware route and the same autopilot without its sonar, i.e. dead reckoning on
+the IMU and compass) and ``salish-sea-*`` (open sea, the built-in coarse grid).
+
+Settings follow the paper's section 5.2 where it gives them (M = 200 particles on the toy,
+importance resampling every 130 samples, alpha = 0.3, lambda_G = 100, lambda_c = 1 read as a
+cost); the rest (sample time, speed, calibration, noise scaling, the filter) comes from the
+map's flight profile (:mod:`mission.flight_profile`), the same one ``lauv-sitl`` flies. The
+simulated seafloor is the map plus the profile's survey error (``sim_vehicle.world``: 0.3 m on
+the harbour, none on the toy), seeded like ``lauv-sim``'s, and never shown to the autopilot.
+Each row carries ``consistency`` (the fraction of estimates whose true error lies inside the
+reported 95 % ellipse) and ``crlb_rmse_m`` (the posterior Cramer-Rao bound along the flown
+track: the physical limit next to ``rmse_m``). Seeds run in parallel worker processes; each run
+is a pure function of (scenario, seed).
 """
 
 from __future__ import annotations
@@ -23,17 +34,27 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.closed_loop import LoopResult, LoopSettings, run_closed_loop
-from autopilot.core import AutopilotConfig, terrain_nav_filter_params
+from autopilot.core import AutopilotConfig, filter_params_for, terrain_nav_filter_params
+from autopilot.crlb import CrlbParams, posterior_crlb
 from autopilot.guidance import GuidanceParams
 from autopilot.localizer import ParticleFilterParams
 from autopilot.planner import PlannedRoute, PlannerParams, plan_route, plan_shortest_route
 from mission import builtin_maps
+from mission.bathymetry import MapError
+from mission.flight_profile import imu_noise_scale, profile_for
 from mission.maps import load_map
-from sim_vehicle.sensors import ImuNoise, SonarParams
+from sim_vehicle.lockstep import seed_streams
+from sim_vehicle.sensors import CompassParams, ImuNoise, SonarParams
+from sim_vehicle.world import WorldParams, make_world
 
 log = logging.getLogger(__name__)
 
-PLANNERS = ("shortest", "localization-aware")
+PLANNERS = ("shortest", "localization-aware", "dead-reckoning")
+# Where the harbour survey is looked for by default (the maps are not the project's to ship).
+DEFAULT_HARBOUR_MAP = Path("..") / "shared" / "maps" / "apdl-large.npz"
+# The paper's real-map pair on apdl-large: cells (90, 110) -> (250, 25) of its east/north axes.
+HARBOUR_START_EN_M = (-1646.0, 1081.0)
+HARBOUR_GOAL_EN_M = (-46.0, 231.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -53,6 +74,10 @@ class Scenario:
     sonar_max_range_m: float = 200.0
     calibration_s: float = 20.0  # IMU bias alignment at rest before the run (both planners)
     time_budget_factor: float = 3.0  # max flight time = factor * planned length / speed
+    # The simulated seafloor: the map plus a smooth error field (sim_vehicle.world); 0 = the map.
+    world_error_m: float = 0.0
+    world_error_length_m: float | None = None  # None: two map cells
+    compass: bool = False  # the autopilot fuses a compass (filter.compass_sigma_rad > 0)
     filter: ParticleFilterParams = field(default_factory=terrain_nav_filter_params)
     imu: ImuNoise = field(default_factory=ImuNoise)
     planner_params: PlannerParams = field(default_factory=PlannerParams)
@@ -63,14 +88,49 @@ class Scenario:
             raise ValueError(f"planner must be one of {PLANNERS}, got {self.planner!r}")
 
 
-_DENSITY_SCALE_1HZ = math.sqrt(0.02 / 1.0)
-
 
 def _paper_pair(base: Scenario) -> list[Scenario]:
-    return [replace(base, name=f"{base.name}-{p}", planner=p) for p in PLANNERS]
+    return [replace(base, name=f"{base.name}-{p}", planner=p) for p in PLANNERS[:2]]
 
 
-def default_scenarios() -> list[Scenario]:
+def harbour_scenarios(map_path: Path) -> list[Scenario]:
+    """The paper's real-map experiment on the harbour survey, from its flight profile."""
+    bathy = load_map(map_path)
+    profile = profile_for(bathy)
+    base = Scenario(
+        name="harbour",
+        map_name=str(map_path),
+        planner="shortest",
+        start_en_m=HARBOUR_START_EN_M,
+        goal_en_m=HARBOUR_GOAL_EN_M,
+        start_theta_rad=math.atan2(HARBOUR_GOAL_EN_M[1] - HARBOUR_START_EN_M[1], HARBOUR_GOAL_EN_M[0] - HARBOUR_START_EN_M[0]),
+        vehicle_depth_m=2.0,
+        dt_s=profile.dt_s,
+        cruise_speed_m_s=profile.cruise_speed_m_s,
+        lookahead_m=profile.lookahead_m,
+        acceptance_radius_m=profile.acceptance_radius_m,
+        goal_radius_m=profile.goal_radius_m,
+        sonar_max_range_m=profile.sonar_max_range_m,
+        calibration_s=profile.calibration_s,
+        time_budget_factor=profile.time_budget_factor,
+        world_error_m=profile.world_error_m,
+        world_error_length_m=profile.world_error_length_m(bathy),
+        compass=profile.compass_sigma_deg > 0,
+        imu=_table1_imu(profile.dt_s),
+        filter=filter_params_for(profile, bathy),
+        description=f"paper Figs. 6-7 on the Leixoes harbour survey {map_path.name}: depth 2 m, world error {profile.world_error_m} m",
+    )
+    return [replace(base, name=f"harbour-{p}", planner=p) for p in PLANNERS]
+
+
+def _table1_imu(dt_s: float) -> ImuNoise:
+    """Table 1 per-sample sigmas read at 50 Hz, scaled for dt_s (mission.flight_profile)."""
+    k = imu_noise_scale(dt_s)
+    return ImuNoise(accel_sigma_m_s2=0.001 * k, gyro_sigma_rad_s=0.1 * k)
+
+
+def default_scenarios(harbour_map: Path | None = DEFAULT_HARBOUR_MAP) -> list[Scenario]:
+    """Toy and Salish Sea always; the harbour rows when ``harbour_map`` exists."""
     toy = Scenario(
         name="toy",
         map_name="toy",
@@ -97,7 +157,7 @@ def default_scenarios() -> list[Scenario]:
         # smaller by sqrt(0.02 / 1) = 0.14 (an IMU averages its internal samples), for the
         # sensors and for the filter's process noise alike. Biases do not scale.
         dt_s=1.0,
-        imu=ImuNoise(accel_sigma_m_s2=0.001 * _DENSITY_SCALE_1HZ, gyro_sigma_rad_s=0.1 * _DENSITY_SCALE_1HZ),
+        imu=_table1_imu(1.0),
         filter=terrain_nav_filter_params(),  # densities: the same figures at any sample time
         time_budget_factor=2.0,
         calibration_s=60.0,
@@ -109,16 +169,26 @@ def default_scenarios() -> list[Scenario]:
         sonar_max_range_m=2000.0,
         description="paper Figs. 6-7 on a real map: matplotlib's Salish Sea topobathy, 2 km cells",
     )
-    return _paper_pair(toy) + _paper_pair(salish)
+    harbour: list[Scenario] = []
+    if harbour_map is not None and Path(harbour_map).is_file():
+        harbour = harbour_scenarios(Path(harbour_map))
+    return _paper_pair(toy) + harbour + _paper_pair(salish)
 
 
-def scenario_by_name() -> dict[str, Scenario]:
-    return {s.name: s for s in default_scenarios()}
+def scenario_by_name(harbour_map: Path | None = DEFAULT_HARBOUR_MAP) -> dict[str, Scenario]:
+    return {s.name: s for s in default_scenarios(harbour_map)}
+
+
+SCENARIO_NAMES = (
+    "toy-shortest", "toy-localization-aware",
+    "harbour-shortest", "harbour-localization-aware", "harbour-dead-reckoning",
+    "salish-sea-shortest", "salish-sea-localization-aware",
+)
 
 
 def plan_for(scenario: Scenario) -> PlannedRoute:
     bathy = load_map(scenario.map_name)
-    fn = plan_route if scenario.planner == "localization-aware" else plan_shortest_route
+    fn = plan_route if scenario.planner == "localization-aware" else plan_shortest_route  # DR: shortest
     return fn(
         bathy,
         scenario.start_en_m,
@@ -128,19 +198,32 @@ def plan_for(scenario: Scenario) -> PlannedRoute:
     )
 
 
-def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, LoopResult]:
+def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, LoopResult, float]:
     scenario, waypoints, route_length_m, seed = args
     bathy = load_map(scenario.map_name)
     expected_s = route_length_m / scenario.cruise_speed_m_s
+    decimate = max(1, int(round(1.0 / scenario.dt_s))) if scenario.dt_s < 1.0 else 1
+    # Dead reckoning: the same autopilot whose sonar never returns (it predicts only).
+    sonar = SonarParams(max_range_m=scenario.sonar_max_range_m,
+                        dropout_probability=1.0 if scenario.planner == "dead-reckoning" else 0.0)
     settings = LoopSettings(
         dt_s=scenario.dt_s,
         max_time_s=max(60.0, scenario.time_budget_factor * expected_s),
         snapshot_times_s=tuple(expected_s * f for f in (0.02, 0.33, 0.66, 0.97)),
-        record_every=max(1, int(round(1.0 / scenario.dt_s))) if scenario.dt_s < 1.0 else 1,
-        sonar=SonarParams(max_range_m=scenario.sonar_max_range_m),
+        record_every=1,  # every sample for the bound; decimated below
+        sonar=sonar,
         imu=scenario.imu,
         calibration_s=scenario.calibration_s,
     )
+    world = None
+    if scenario.world_error_m > 0:
+        # Seeded as lauv-sim seeds its world (sim_vehicle.lockstep.seed_streams), so that the
+        # same seed flies over the same seafloor in-process and in SITL.
+        world = make_world(
+            bathy,
+            WorldParams(error_sigma_m=scenario.world_error_m, error_length_m=scenario.world_error_length_m),
+            np.random.default_rng(seed_streams(seed).world),
+        )
     config = AutopilotConfig(
         filter=scenario.filter,
         guidance=GuidanceParams(
@@ -157,11 +240,49 @@ def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, 
         config=config,
         settings=settings,
         seed=seed,
+        world=world,
     )
-    return scenario.name, seed, result
+    crlb = posterior_crlb(
+        result.time_s, result.truth_en_m[:, 0], result.truth_en_m[:, 1], result.heading_truth_rad,
+        result.speed_truth_uv_m_s[:, 0], result.speed_truth_uv_m_s[:, 1], bathy,
+        crlb_params(scenario), sonar_valid=result.sonar_valid,
+    )
+    keep = np.zeros(len(result.time_s), bool)
+    keep[::decimate] = True
+    keep[-1] = True
+    result = replace(
+        result,
+        time_s=result.time_s[keep], truth_en_m=result.truth_en_m[keep], estimate_en_m=result.estimate_en_m[keep],
+        spread_m=result.spread_m[keep], covariance_en_m2=result.covariance_en_m2[keep], localised=result.localised[keep],
+        heading_truth_rad=result.heading_truth_rad[keep], speed_truth_uv_m_s=result.speed_truth_uv_m_s[keep],
+        sonar_valid=result.sonar_valid[keep], crlb_sigma_m=crlb.position_sigma_m[keep],
+    )
+    return scenario.name, seed, result, crlb.rmse_m
 
 
-def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult]) -> dict:
+def crlb_params(scenario: Scenario) -> CrlbParams:
+    """The bound's noise: the SIMULATOR's (the truth's), as densities, and the filter's prior.
+
+    Map error enters as white (sonar^2 + world^2 per ping): an optimistic bound when the real
+    error is correlated along the track, which it is -- a lower bound still.
+    """
+    dt = scenario.dt_s
+    f = scenario.filter
+    return CrlbParams(
+        accel_density_m_s2_rthz=scenario.imu.accel_sigma_m_s2 * math.sqrt(dt),
+        gyro_density_rad_s_rthz=scenario.imu.gyro_sigma_rad_s * math.sqrt(dt),
+        sonar_sigma_m=SonarParams().sigma_m,
+        map_sigma_m=scenario.world_error_m,
+        compass_sigma_rad=CompassParams().sigma_rad if scenario.compass else 0.0,
+        init_sigma_east_m=f.init_sigma_east_m,
+        init_sigma_north_m=f.init_sigma_north_m,
+        init_sigma_theta_rad=f.init_sigma_theta_rad,
+        init_sigma_u_m_s=f.init_sigma_u_m_s,
+        init_sigma_v_m_s=f.init_sigma_v_m_s,
+    )
+
+
+def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult], crlb_rmse_m: list[float] | None = None) -> dict:
     # Reached: the true vehicle came within goal_radius_m of the goal (the autopilot stops on
     # its *estimate*, so the true final position also carries the estimate's error).
     reached = [(not r.grounded) and r.closest_to_goal_m <= scenario.goal_radius_m for r in results]
@@ -182,6 +303,12 @@ def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult]
         "grounded": float(np.mean([r.grounded for r in results])),
         "duration_s": float(np.mean([r.duration_s for r in results])),
         "localised_fraction": float(np.mean([r.localised.mean() for r in results])),
+        "consistency": float(np.mean([r.consistency for r in results])),
+        "consistency_min": float(np.min([r.consistency for r in results])),
+        "crlb_rmse_m": float(np.mean(crlb_rmse_m)) if crlb_rmse_m else math.nan,
+        "crlb_rmse_median_m": float(np.median(crlb_rmse_m)) if crlb_rmse_m else math.nan,
+        "final_error_median_m": float(np.median([r.final_error_m for r in results])),
+        "world_error_m": scenario.world_error_m,
         "settings": {
             "n_particles": scenario.filter.n_particles,
             "resample_period": scenario.filter.resample_period,
@@ -209,24 +336,27 @@ def run(
     routes = {s.name: plan_for(s) for s in scenarios}
     jobs = [(s, routes[s.name].waypoints_en_m, routes[s.name].length_m, seed) for s in scenarios for seed in range(seeds)]
     by_scenario: dict[str, dict[int, LoopResult]] = {s.name: {} for s in scenarios}
+    bounds: dict[str, dict[int, float]] = {s.name: {} for s in scenarios}
     t0 = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="runs", unit="run", disable=not progress, file=sys.stderr)
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for name, seed, res in pool.map(_run_seed, jobs, chunksize=1):
+            for name, seed, res, bound in pool.map(_run_seed, jobs, chunksize=1):
                 by_scenario[name][seed] = res
+                bounds[name][seed] = bound
                 bar.update()
     else:
         for job in jobs:
-            name, seed, res = _run_seed(job)
+            name, seed, res, bound = _run_seed(job)
             by_scenario[name][seed] = res
+            bounds[name][seed] = bound
             bar.update()
     bar.close()
     wall_s = time.perf_counter() - t0
     rows = []
     for s in scenarios:
         results = [by_scenario[s.name][k] for k in sorted(by_scenario[s.name])]
-        rows.append(summarise(s, routes[s.name], results))
+        rows.append(summarise(s, routes[s.name], results, [bounds[s.name][k] for k in sorted(bounds[s.name])]))
     (out_dir / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     table = markdown_table(rows)
     (out_dir / "results.md").write_text(
@@ -241,27 +371,37 @@ def run(
     return rows
 
 
+def _pm(mean: float, sd: float, seeds: int) -> str:
+    """mean ± sd, or the mean alone for one seed (a spread of one run is not 0)."""
+    return f"{mean:.2f} ± {sd:.2f}" if seeds > 1 else f"{mean:.2f}"
+
+
 def markdown_table(rows: list[dict]) -> str:
     head = (
-        "| scenario | planner | seeds | rmse_m (mean ± sd) | rmse_m median | final_error_m | max_error_m | path_length_m | reached_goal | grounded |\n"
-        "|---|---|---|---|---|---|---|---|---|---|"
+        "| scenario | planner | seeds | rmse_m (mean ± sd) | rmse_m median | crlb_rmse_m | consistency (mean / min) "
+        "| final_error_m median | path_length_m | reached_goal | grounded |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [head]
     for r in rows:
+        cons = r.get("consistency", math.nan)
         lines.append(
-            f"| {r['scenario']} | {r['planner']} | {r['seeds']} | {r['rmse_m']:.2f} ± {r['rmse_std_m']:.2f} | {r['rmse_median_m']:.2f} | "
-            f"{r['final_error_m']:.2f} | {r['max_error_m']:.2f} | {r['path_length_m']:.1f} | "
-            f"{r['reached_goal']:.2f} | {r['grounded']:.2f} |"
+            f"| {r['scenario']} | {r['planner']} | {r['seeds']} | {_pm(r['rmse_m'], r['rmse_std_m'], r['seeds'])} | "
+            f"{r['rmse_median_m']:.2f} | {r.get('crlb_rmse_m', math.nan):.2f} | "
+            f"{cons:.2f} / {r.get('consistency_min', cons):.2f} | {r.get('final_error_median_m', r['final_error_m']):.2f} | "
+            f"{r['path_length_m']:.1f} | {r['reached_goal']:.2f} | {r['grounded']:.2f} |"
         )
     return "\n".join(lines)
 
 
 def cli(argv: list[str] | None = None) -> int:
-    names = list(scenario_by_name())
     ap = argparse.ArgumentParser(prog="lauv-reproduce", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output directory (default out/reproduce)")
     ap.add_argument("--seeds", type=int, default=20, help="seeds per scenario (default 20)")
-    ap.add_argument("--scenario", action="append", choices=names, help="scenario to run (repeatable; default all)")
+    ap.add_argument("--scenario", action="append", choices=SCENARIO_NAMES, help="scenario to run (repeatable; default all)")
+    ap.add_argument("--harbour-map", type=Path, default=DEFAULT_HARBOUR_MAP, metavar="FILE",
+                    help=f"the Leixoes survey apdl-large.npz for the harbour-* scenarios (default {DEFAULT_HARBOUR_MAP}; "
+                         "skipped when absent)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -271,8 +411,20 @@ def cli(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         ap.error("--workers must be >= 1")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    table = scenario_by_name()
-    scenarios = [table[n] for n in (args.scenario or names)]
+    try:
+        table = scenario_by_name(args.harbour_map)
+    except (MapError, OSError) as exc:
+        ap.error(f"--harbour-map: {exc}")
+    if not args.harbour_map.is_file():
+        print(f"lauv-reproduce: harbour scenarios skipped: no map at {args.harbour_map} (give --harbour-map FILE)",
+              file=sys.stderr)
+    wanted = args.scenario or [n for n in SCENARIO_NAMES if n in table]
+    missing = [n for n in wanted if n not in table]
+    if missing:
+        print(f"lauv-reproduce: {', '.join(missing)} skipped: no harbour map at {args.harbour_map}", file=sys.stderr)
+    scenarios = [table[n] for n in wanted if n in table]
+    if not scenarios:
+        return 0
     run(scenarios, args.seeds, args.out, workers=args.workers, figures=not args.no_figures, progress=not args.no_progress)
     return 0
 

@@ -87,13 +87,16 @@ PROFILES: dict[str, FlightProfile] = {
     # Harbour surveys. 10 Hz keeps a 30-minute flight affordable; two minutes at rest bring the
     # gyro bias residual to ~0.0013 rad/s (Table 1 at 10 Hz); 1.5 m/s is the LAUV's cruise. The
     # survey error (0.3 m, two cells) is a multibeam harbour survey's (terrain-nav-theory.md);
+    # the filter assumes 1.5 x that (0.45 m): its along-track error model (a smooth
+    # Gauss-Markov process) is not the 2-D field, and with 0.3 m it was overconfident on 2 of 4
+    # harbour runs (consistency 0.47, 0.55) where 0.45 m gave 0.98-0.99 at the same accuracy;
     # the compass sigma (2 deg) is above the simulated magnetometer's 1.1 deg on purpose: the
     # autopilot's noise figures are not the simulator's.
     "survey": FlightProfile(
         kind="survey", dt_s=0.1, calibration_s=120.0, cruise_speed_m_s=1.5, lookahead_m=20.0,
         acceptance_radius_m=10.0, goal_radius_m=30.0, sonar_max_range_m=200.0, time_budget_factor=2.0,
         world_error_m=0.3, world_error_length_cells=2.0,
-        particles=5000, map_sigma_m=0.3, map_error_length_cells=2.0, compass_sigma_deg=2.0, sonar_sigma_m=0.2,
+        particles=5000, map_sigma_m=0.45, map_error_length_cells=2.0, compass_sigma_deg=2.0, sonar_sigma_m=0.2,
     ),
 }
 _BUILTIN_KINDS = {"toy": "toy", "salish-sea": "regional"}
