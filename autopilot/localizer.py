@@ -214,7 +214,7 @@ class ParticleFilterParams:
     # chi-square quantile nis_quantile with as many degrees of freedom as independent map
     # patches in the window (>= 1). 0 = off.
     nis_window_s: float = 10.0
-    nis_quantile: float = 0.999
+    nis_quantile: float = 0.99
     nis_min_pings: int = 10  # no verdict from fewer pings in the window
     dtype: str = "float64"  # or "float32" (halves memory; the random stream is the same)
     # "numpy": the reference implementation in this module; "fast": fused numba kernels (same
