@@ -67,7 +67,6 @@ from mission.bathymetry import BathymetryMap
 __all__ = [
     "CrlbParams",
     "CrlbTrack",
-    "depth_gradient_at",
     "posterior_crlb",
 ]
 
@@ -188,44 +187,6 @@ class CrlbTrack:
         return float(self.position_sigma_m[-1])
 
 
-def depth_gradient_at(bathymetry: BathymetryMap, east_m, north_m) -> tuple[np.ndarray, np.ndarray]:
-    """(dd/de, dd/dn) in m/m of the bilinear surface that ``bathymetry.depth_at`` interpolates.
-
-    Taken on the same cell as ``depth_at`` (the node at a cell's right/top edge belongs to the
-    cell on its left/below), so it is exact for a planar map and is the derivative of the lookup
-    the filter and the simulator use. NaN off the lattice or where any of the cell's four corners
-    has no data (the gradient needs all four, even where ``depth_at`` is still defined).
-    Vectorised over points; arrays broadcast.
-    """
-    e = np.asarray(east_m, dtype=np.float64)
-    n = np.asarray(north_m, dtype=np.float64)
-    e, n = np.broadcast_arrays(e, n)
-    rows, cols = bathymetry.shape
-    cell = bathymetry.cell_m
-    fx = (e - bathymetry.east0_m) / cell
-    fy = (n - bathymetry.north0_m) / cell
-    with np.errstate(invalid="ignore"):
-        inside = (fx >= 0) & (fx <= cols - 1) & (fy >= 0) & (fy <= rows - 1)
-    fx = np.where(inside, fx, 0.0)
-    fy = np.where(inside, fy, 0.0)
-    ix = np.minimum(fx.astype(np.int64), cols - 2)
-    iy = np.minimum(fy.astype(np.int64), rows - 2)
-    tx = fx - ix
-    ty = fy - iy
-    depth = bathymetry.depth_m
-    d00 = depth[iy, ix]
-    d01 = depth[iy, ix + 1]
-    d10 = depth[iy + 1, ix]
-    d11 = depth[iy + 1, ix + 1]
-    # d = (1-tx)(1-ty) d00 + tx(1-ty) d01 + (1-tx) ty d10 + tx ty d11, differentiated; a NaN
-    # corner makes the result NaN by itself.
-    d_east = ((1 - ty) * (d01 - d00) + ty * (d11 - d10)) / cell
-    d_north = ((1 - tx) * (d10 - d00) + tx * (d11 - d01)) / cell
-    d_east = np.where(inside, d_east, np.nan)
-    d_north = np.where(inside, d_north, np.nan)
-    return d_east, d_north
-
-
 def _as_track_array(name: str, values, length: int | None) -> np.ndarray:
     a = np.asarray(values, dtype=np.float64)
     if a.ndim != 1:
@@ -288,7 +249,7 @@ def posterior_crlb(
             raise ValueError(f"sonar_valid has shape {valid.shape} but time_s has {k_n} samples")
 
     # Measurement side, vectorised: gradient at every true position, R with the slope term.
-    g_e, g_n = depth_gradient_at(bathymetry, e, n)
+    g_e, g_n = bathymetry.depth_gradient_at(e, n)
     ping_used = valid & np.isfinite(g_e) & np.isfinite(g_n)
     ping_used[0] = False
     g_e = np.where(ping_used, g_e, 0.0)

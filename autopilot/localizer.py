@@ -737,14 +737,10 @@ class ParticleFilter:
         return phi, p_inf - phi @ p_inf @ phi.T
 
     def _slope_at(self, east_m: float, north_m: float) -> float:
-        """|grad depth| of the map at a point (central differences over one cell; 0 off the map)."""
-        h = self._map.cell_m
-        d = self._map.depth_at(
-            np.array([east_m + h, east_m - h, east_m, east_m]), np.array([north_m, north_m, north_m + h, north_m - h])
-        )
-        if not np.isfinite(d).all():
-            return 0.0
-        return math.hypot(float(d[0] - d[1]), float(d[2] - d[3])) / (2.0 * h)
+        """|grad depth| of the map's bilinear surface at a point (0 off the map or at a hole)."""
+        g_e, g_n = self._map.depth_gradient_at(east_m, north_m)
+        slope = math.hypot(float(g_e), float(g_n))
+        return slope if math.isfinite(slope) else 0.0
 
     # --- divergence -------------------------------------------------------------------------
     def _after_ping(self, sonar_range_m: float, vehicle_depth_m: float) -> None:

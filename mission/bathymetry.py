@@ -88,25 +88,30 @@ class BathymetryMap:
         return (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
 
     # --- lookup -----------------------------------------------------------------------------
-    def depth_at(self, east_m, north_m) -> np.ndarray:
-        """Bilinear depth at N points; NaN outside the lattice or where a corner has no data.
-
-        Exact at nodes. Vectorised: one gather of four corners, no Python loop.
-        """
+    def _bilinear_cells(self, east_m, north_m):
+        """(inside, ix, iy, tx, ty): the cell of each point and its fractions inside it."""
         e = np.asarray(east_m, dtype=np.float64)
         n = np.asarray(north_m, dtype=np.float64)
         e, n = np.broadcast_arrays(e, n)
         rows, cols = self.shape
         fx = (e - self.east0_m) / self.cell_m
         fy = (n - self.north0_m) / self.cell_m
-        inside = (fx >= 0) & (fx <= cols - 1) & (fy >= 0) & (fy <= rows - 1)
+        with np.errstate(invalid="ignore"):
+            inside = (fx >= 0) & (fx <= cols - 1) & (fy >= 0) & (fy <= rows - 1)
         fx = np.where(inside, fx, 0.0)
         fy = np.where(inside, fy, 0.0)
         # The last node belongs to the cell on its left/below so that x = cols-1 stays in range.
         ix = np.minimum(fx.astype(np.int64), cols - 2)
         iy = np.minimum(fy.astype(np.int64), rows - 2)
-        tx = fx - ix
-        ty = fy - iy
+        return inside, ix, iy, fx - ix, fy - iy
+
+    def depth_at(self, east_m, north_m) -> np.ndarray:
+        """Bilinear depth at N points; NaN outside the lattice or where a corner has no data.
+
+        Exact at nodes. Vectorised: one gather of four corners, no Python loop.
+        """
+        inside, ix, iy, tx, ty = self._bilinear_cells(east_m, north_m)
+        cols = self.shape[1]
         flat = self._depth_flat
         nan_flat = self._nan_flat
         k = iy * cols + ix
@@ -125,6 +130,27 @@ class BathymetryMap:
         )
         inside &= ~bad
         return np.where(inside, out, np.nan)
+
+    def depth_gradient_at(self, east_m, north_m) -> tuple[np.ndarray, np.ndarray]:
+        """(dd/de, dd/dn) in m/m of the bilinear surface :meth:`depth_at` interpolates.
+
+        Taken on the same cell as ``depth_at``, so it is exact for a planar map and is the
+        derivative of the lookup the filter and the simulator use. NaN off the lattice or where
+        any of the cell's four corners has no data (the gradient needs all four, even where
+        ``depth_at`` is still defined). Vectorised over points; arrays broadcast.
+        """
+        inside, ix, iy, tx, ty = self._bilinear_cells(east_m, north_m)
+        depth = self.depth_m
+        cell = self.cell_m
+        d00 = depth[iy, ix]
+        d01 = depth[iy, ix + 1]
+        d10 = depth[iy + 1, ix]
+        d11 = depth[iy + 1, ix + 1]
+        # d = (1-tx)(1-ty) d00 + tx(1-ty) d01 + (1-tx) ty d10 + tx ty d11, differentiated; a NaN
+        # corner makes the result NaN by itself.
+        d_east = ((1 - ty) * (d01 - d00) + ty * (d11 - d10)) / cell
+        d_north = ((1 - tx) * (d10 - d00) + tx * (d11 - d01)) / cell
+        return np.where(inside, d_east, np.nan), np.where(inside, d_north, np.nan)
 
     @cached_property
     def _depth_flat(self) -> np.ndarray:

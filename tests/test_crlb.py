@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.crlb import CrlbParams, CrlbTrack, depth_gradient_at, posterior_crlb
+from autopilot.crlb import CrlbParams, CrlbTrack, posterior_crlb
 from mission.bathymetry import BathymetryMap
 from mission.geodesy import Georeference
 
@@ -298,7 +298,7 @@ def test_matches_tichavsky_information_recursion():
     out = run(track, bathymetry, params)
     x = states(track)
     j = np.linalg.inv(p0_matrix(params))
-    g_e, g_n = depth_gradient_at(bathymetry, x[:, 0], x[:, 1])
+    g_e, g_n = bathymetry.depth_gradient_at(x[:, 0], x[:, 1])
     for k in range(1, x.shape[0]):
         dt = track["time_s"][k] - track["time_s"][k - 1]
         f = numeric_jacobian(x[k - 1], dt)
@@ -369,7 +369,7 @@ def test_gradient_is_exact_on_a_plane_and_the_derivative_of_depth_at():
     rng = np.random.default_rng(7)
     e = rng.uniform(-40.0, 60.0, 2000)
     n = rng.uniform(-40.0, 60.0, 2000)
-    g_e, g_n = depth_gradient_at(plane, e, n)
+    g_e, g_n = plane.depth_gradient_at(e, n)
     np.testing.assert_allclose(g_e, 0.3, rtol=1e-9)
     np.testing.assert_allclose(g_n, -0.2, rtol=1e-9)
     # On a rough map: central differences of depth_at inside cells (away from cell edges).
@@ -379,7 +379,7 @@ def test_gradient_is_exact_on_a_plane_and_the_derivative_of_depth_at():
     col = rng.integers(0, 29, 500) + rng.uniform(0.1, 0.9, 500)
     row = rng.integers(0, 19, 500) + rng.uniform(0.1, 0.9, 500)
     e, n = 5.0 + 2.0 * col, -3.0 + 2.0 * row
-    g_e, g_n = depth_gradient_at(rough, e, n)
+    g_e, g_n = rough.depth_gradient_at(e, n)
     h = 1e-5
     fd_e = (rough.depth_at(e + h, n) - rough.depth_at(e - h, n)) / (2 * h)
     fd_n = (rough.depth_at(e, n + h) - rough.depth_at(e, n - h)) / (2 * h)
@@ -391,7 +391,7 @@ def test_gradient_is_nan_off_the_map_and_next_to_holes():
     depth = np.full((10, 10), 30.0)
     depth[4, 4] = np.nan
     m = BathymetryMap(depth_m=depth, cell_m=1.0, georef=GEOREF)
-    g_e, g_n = depth_gradient_at(m, [-0.1, 9.5, 3.5, 4.5, 4.5, 1.0, 9.0], [1.0, 1.0, 3.5, 4.5, 3.5, 1.0, 9.0])
+    g_e, g_n = m.depth_gradient_at([-0.1, 9.5, 3.5, 4.5, 4.5, 1.0, 9.0], [1.0, 1.0, 3.5, 4.5, 3.5, 1.0, 9.0])
     assert np.isnan(g_e[:5]).all() and np.isnan(g_n[:5]).all()
     np.testing.assert_array_equal(g_e[5:], 0.0)  # flat; the far corner (9, 9) is on the lattice
     np.testing.assert_array_equal(g_n[5:], 0.0)
