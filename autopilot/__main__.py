@@ -43,8 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state-dir", type=Path, default=None, metavar="DIR",
                    help=f"parameters and logs (default {default_state_dir()})")
     p.add_argument("--tlog", type=Path, default=None, metavar="FILE", help="telemetry log (default: in --state-dir)")
-    p.add_argument("--particles", type=_int_in(10, 20000), default=None, metavar="N",
-                   help="particles M (parameter PF_PARTICLES; default stored value or 200)")
+    p.add_argument("--particles", type=_int_in(10, 100000), default=None, metavar="N",
+                   help="particles M (parameter PF_PARTICLES; default: the stored value, else the map's flight profile: 200 on the toy, 10000 on survey maps)")
     p.add_argument("--seed", type=_int_in(0, 2**63 - 1), default=None, metavar="N",
                    help="random seed of the particle filter (default: fresh entropy, logged)")
     p.add_argument("--vehicle-depth", type=_non_negative, default=None, metavar="M",

@@ -70,6 +70,10 @@ def filter_params_for(profile: FlightProfile, bathymetry: BathymetryMap, **overr
         map_sigma_m=profile.map_sigma_m,
         map_error_length_m=profile.map_error_length_m(bathymetry),
         compass_sigma_rad=math.radians(profile.compass_sigma_deg),
+        compass_bias_sigma_rad=math.radians(profile.compass_bias_sigma_deg),
+        # The vehicle is aligned at rest (the calibration): its speed is known to be 0 then.
+        init_sigma_u_m_s=0.005,
+        init_sigma_v_m_s=0.005,
         not_localised_spread_m=max(5.0, 3.0 * bathymetry.cell_m),
     )
     settings.update(overrides)

@@ -166,6 +166,16 @@ class ParticleFilterParams:
     # every frame that carries one. Without it the heading random-walks with the gyro (Table 1:
     # 0.8 deg/sqrt(s)) and the cloud grows by tens of metres a minute over flat floor. 0 = off.
     compass_sigma_rad: float = 0.0
+    # The compass readings are averaged (circular mean) over this long and fused once per
+    # interval with compass_sigma_rad: a compass's error is mostly slow (deviation, soft iron),
+    # so ten readings a second are not ten independent ones, and weighting every sample
+    # resampled the cloud every few samples, whose genetic drift walked the mean of the
+    # unobserved states (surge speed) away from the truth by ~0.05 m/s in 800 s (measured).
+    compass_interval_s: float = 1.0
+    # 1-sigma of the compass's constant deviation (magnetic deviation, mounting), a state of
+    # every particle when > 0: a compass reads the heading plus this bias, which no amount of
+    # averaging removes and which makes compass-aided dead reckoning drift across the track.
+    compass_bias_sigma_rad: float = 0.0
     # Per-ping log-likelihood floor: a particle off the map or over a no-data cell (NaN lookup)
     # gets this, as does any particle whose innovation is worse than sqrt(-2 floor) sigma_w
     # (10 sigma_w for -50). Finite, so such particles die at the next resampling instead of
@@ -242,6 +252,8 @@ class ParticleFilterParams:
             "footprint_m",
             "nis_window_s",
             "compass_sigma_rad",
+            "compass_interval_s",
+            "compass_bias_sigma_rad",
             "roughening_k",
             "min_ess_fraction",
             "init_sigma_accel_bias_m_s2",
@@ -350,6 +362,12 @@ class ParticleFilter:
         if params.map_sigma_m > 0 and params.map_error_length_m > 0:
             self._mb_row = self._dim
             self._dim += 2  # b and its derivative along the track
+        # Compass bias state (compass fused with compass_bias_sigma_rad > 0): each particle's
+        # hypothesis of the compass's deviation, which the terrain then selects.
+        self._cb_row = -1
+        if params.compass_sigma_rad > 0 and params.compass_bias_sigma_rad > 0:
+            self._cb_row = self._dim
+            self._dim += 1
         self._mb_cov = self._map_error_prior()  # common 2x2 covariance of every particle's (b, b')
         self._mb_step = (np.eye(2), np.zeros(2))  # (transition, gain) of the current ping
         self._distance_at_ping_m = 0.0
@@ -502,6 +520,9 @@ class ParticleFilter:
         if self._mb_row >= 0:
             mean_list += [0.0, 0.0]  # no map error known yet; its variance is the common one
             sigmas += [0.0, 0.0]
+        if self._cb_row >= 0:
+            mean_list.append(0.0)
+            sigmas.append(p.compass_bias_sigma_rad)
         # Drawn in float64 whatever the storage dtype, so float32 and float64 filters given the
         # same seed consume the same random numbers; row by row in chunks, which is the same
         # stream as one [D, M] draw (numpy fills it in C order) without [D, M] temporaries.
@@ -522,6 +543,7 @@ class ParticleFilter:
         self._n_resamples = 0
         self._was_localised = True
         self._nis.clear()
+        self._compass_sum = [0.0, 0.0, 0.0]  # sin, cos, seconds since the last compass fusion
         self._mb_cov = self._map_error_prior()
         self._distance_at_ping_m = self._distance_m
         logger.debug(
@@ -647,6 +669,19 @@ class ParticleFilter:
         self._after_ping(sonar_range_m, vehicle_depth_m)
         return True
 
+    def _accumulate_compass(self, compass_theta_rad: float, dt_s: float) -> None:
+        """Average the compass over compass_interval_s, then fuse the mean (update_heading)."""
+        p = self._params
+        if p.compass_sigma_rad <= 0 or not math.isfinite(compass_theta_rad):
+            return
+        self._compass_sum[0] += math.sin(compass_theta_rad)
+        self._compass_sum[1] += math.cos(compass_theta_rad)
+        self._compass_sum[2] += dt_s
+        if self._compass_sum[2] >= p.compass_interval_s - 1e-9:
+            mean = math.atan2(self._compass_sum[0], self._compass_sum[1])
+            self._compass_sum = [0.0, 0.0, 0.0]
+            self.update_heading(mean)
+
     def update_heading(self, compass_theta_rad: float) -> bool:
         """Weight the particles by a compass heading (from east, counter-clockwise).
 
@@ -656,7 +691,8 @@ class ParticleFilter:
         if sigma <= 0 or not math.isfinite(compass_theta_rad):
             return False
         self._normalise_log_w()
-        dtheta = _wrap_angle(self._x[THETA] - compass_theta_rad)
+        theta = self._x[THETA] if self._cb_row < 0 else self._x[THETA] + self._x[self._cb_row]
+        dtheta = _wrap_angle(theta - compass_theta_rad)
         log_lik = dtheta * dtheta
         log_lik *= -0.5 / (sigma * sigma)
         np.fmax(log_lik, self._params.log_likelihood_floor, out=log_lik)
@@ -960,7 +996,7 @@ class ParticleFilter:
         else:
             self.predict(sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s, dt_s)
             self.update(sample.sonar_range_m, sample.depth_m)
-        self.update_heading(compass_theta_rad)
+        self._accumulate_compass(compass_theta_rad, dt_s)
         self._samples_since_resample += 1
         return self.maybe_resample()
 

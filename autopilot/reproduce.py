@@ -78,6 +78,7 @@ class Scenario:
     world_error_m: float = 0.0
     world_error_length_m: float | None = None  # None: two map cells
     compass: bool = False  # the autopilot fuses a compass (filter.compass_sigma_rad > 0)
+    compass_bias_sigma_deg: float = 0.0  # the simulated compass's deviation: N(0, this) per seed
     filter: ParticleFilterParams = field(default_factory=terrain_nav_filter_params)
     imu: ImuNoise = field(default_factory=ImuNoise)
     planner_params: PlannerParams = field(default_factory=PlannerParams)
@@ -116,6 +117,7 @@ def harbour_scenarios(map_path: Path) -> list[Scenario]:
         world_error_m=profile.world_error_m,
         world_error_length_m=profile.world_error_length_m(bathy),
         compass=profile.compass_sigma_deg > 0,
+        compass_bias_sigma_deg=profile.world_compass_bias_deg,
         imu=_table1_imu(profile.dt_s),
         filter=filter_params_for(profile, bathy),
         description=f"paper Figs. 6-7 on the Leixoes harbour survey {map_path.name}: depth 2 m, world error {profile.world_error_m} m",
@@ -214,6 +216,7 @@ def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, 
         sonar=sonar,
         imu=scenario.imu,
         calibration_s=scenario.calibration_s,
+        compass=CompassParams(bias_rad=compass_bias_rad(scenario, seed)),
     )
     world = None
     if scenario.world_error_m > 0:
@@ -258,6 +261,14 @@ def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, 
         sonar_valid=result.sonar_valid[keep], crlb_sigma_m=crlb.position_sigma_m[keep],
     )
     return scenario.name, seed, result, crlb.rmse_m
+
+
+def compass_bias_rad(scenario: Scenario, seed: int) -> float:
+    """The simulated compass's constant deviation for this seed (its own seed stream)."""
+    if scenario.compass_bias_sigma_deg <= 0:
+        return 0.0
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xC0, 0x4A)))
+    return math.radians(scenario.compass_bias_sigma_deg) * float(rng.standard_normal())
 
 
 def crlb_params(scenario: Scenario) -> CrlbParams:

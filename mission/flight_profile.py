@@ -54,11 +54,14 @@ class FlightProfile:
     # The simulated seafloor for evaluation (sim_vehicle.world): error added to the map.
     world_error_m: float
     world_error_length_cells: float  # correlation length, in map cells
+    # The simulated compass's constant deviation is drawn per run from N(0, this).
+    world_compass_bias_deg: float
     # The filter's part (autopilot.core.filter_params_for).
     particles: int
     map_sigma_m: float  # the survey's vertical error the filter assumes (0 = perfect map)
     map_error_length_cells: float  # its correlation length, in map cells
     compass_sigma_deg: float  # 0 = the paper's IMU-only prediction
+    compass_bias_sigma_deg: float  # the filter's prior on the compass's constant deviation
     sonar_sigma_m: float
 
     def imu_noise_scale(self) -> float:
@@ -75,14 +78,16 @@ PROFILES: dict[str, FlightProfile] = {
     "toy": FlightProfile(
         kind="toy", dt_s=0.02, calibration_s=20.0, cruise_speed_m_s=1.5, lookahead_m=5.0,
         acceptance_radius_m=1.0, goal_radius_m=3.0, sonar_max_range_m=200.0, time_budget_factor=3.0,
-        world_error_m=0.0, world_error_length_cells=2.0,
-        particles=200, map_sigma_m=0.0, map_error_length_cells=0.0, compass_sigma_deg=0.0, sonar_sigma_m=0.5,
+        world_error_m=0.0, world_error_length_cells=2.0, world_compass_bias_deg=0.0,
+        particles=200, map_sigma_m=0.0, map_error_length_cells=0.0, compass_sigma_deg=0.0, compass_bias_sigma_deg=0.0,
+        sonar_sigma_m=0.5,
     ),
     "regional": FlightProfile(
         kind="regional", dt_s=1.0, calibration_s=60.0, cruise_speed_m_s=1.5, lookahead_m=400.0,
         acceptance_radius_m=300.0, goal_radius_m=1000.0, sonar_max_range_m=2000.0, time_budget_factor=2.0,
-        world_error_m=0.0, world_error_length_cells=2.0,
-        particles=200, map_sigma_m=0.0, map_error_length_cells=0.0, compass_sigma_deg=0.0, sonar_sigma_m=0.5,
+        world_error_m=0.0, world_error_length_cells=2.0, world_compass_bias_deg=0.0,
+        particles=200, map_sigma_m=0.0, map_error_length_cells=0.0, compass_sigma_deg=0.0, compass_bias_sigma_deg=0.0,
+        sonar_sigma_m=0.5,
     ),
     # Harbour surveys. 10 Hz keeps a 30-minute flight affordable; two minutes at rest bring the
     # gyro bias residual to ~0.0013 rad/s (Table 1 at 10 Hz); 1.5 m/s is the LAUV's cruise. The
@@ -91,12 +96,14 @@ PROFILES: dict[str, FlightProfile] = {
     # Gauss-Markov process) is not the 2-D field, and with 0.3 m it was overconfident on 2 of 4
     # harbour runs (consistency 0.47, 0.55) where 0.45 m gave 0.98-0.99 at the same accuracy;
     # the compass sigma (2 deg) is above the simulated magnetometer's 1.1 deg on purpose: the
-    # autopilot's noise figures are not the simulator's.
+    # autopilot's noise figures are not the simulator's. A compass keeps a deviation of a degree
+    # or two after calibration (simulated: N(0, 1.5 deg) per run; the filter's prior 2 deg).
     "survey": FlightProfile(
         kind="survey", dt_s=0.1, calibration_s=120.0, cruise_speed_m_s=1.5, lookahead_m=20.0,
         acceptance_radius_m=10.0, goal_radius_m=30.0, sonar_max_range_m=200.0, time_budget_factor=2.0,
-        world_error_m=0.3, world_error_length_cells=2.0,
-        particles=5000, map_sigma_m=0.45, map_error_length_cells=2.0, compass_sigma_deg=2.0, sonar_sigma_m=0.2,
+        world_error_m=0.3, world_error_length_cells=2.0, world_compass_bias_deg=1.5,
+        particles=10000, map_sigma_m=0.45, map_error_length_cells=2.0, compass_sigma_deg=2.0, compass_bias_sigma_deg=2.0,
+        sonar_sigma_m=0.2,
     ),
 }
 _BUILTIN_KINDS = {"toy": "toy", "salish-sea": "regional"}

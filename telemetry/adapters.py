@@ -232,10 +232,14 @@ def health_message(
     comm_errors: int = 0,
     sim_frames: int = 0,
     sim_retransmissions: int = 0,
+    nav_diverged: bool = False,
+    nis_mean: float = math.nan,
 ) -> HealthV1:
     """From a ``SensorHealth``-like record (imu, compass, pressure, gps, sonar, localised,
-    prearm_ok, motors) and the link flags."""
-    failsafes = tuple(name for name, on in (("sim_lost", sim_lost), ("gcs_lost", gcs_lost)) if on)
+    prearm_ok, motors), the link flags and the navigation filter's divergence state."""
+    failsafes = tuple(
+        name for name, on in (("sim_lost", sim_lost), ("gcs_lost", gcs_lost), ("nav_diverged", nav_diverged)) if on
+    )
     return HealthV1(
         time_s=float(time_s),
         sim_link_ok=not sim_lost,
@@ -253,6 +257,8 @@ def health_message(
         comm_errors=int(comm_errors),
         sim_frames=int(sim_frames),
         sim_retransmissions=int(sim_retransmissions),
+        diverged=bool(nav_diverged),
+        nis_mean=float(nis_mean),
     )
 
 

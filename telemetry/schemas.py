@@ -302,7 +302,7 @@ class HealthV1(Message):
     SCHEMA: ClassVar[str] = "lauv.Health.v1"
     CHANGE_FIELDS: ClassVar[tuple[str, ...]] = (
         "sim_link_ok", "gcs_link_ok", "imu_ok", "compass_ok", "pressure_ok", "gps_ok", "sonar_ok",
-        "localised", "prearm_ok", "motors_ok", "prearm_problem", "failsafes",
+        "localised", "prearm_ok", "motors_ok", "prearm_problem", "failsafes", "diverged",
     )
 
     time_s: float
@@ -317,10 +317,15 @@ class HealthV1(Message):
     prearm_ok: bool
     motors_ok: bool
     prearm_problem: str | None
-    failsafes: tuple[str, ...]  # e.g. ("sim_lost",), ("gcs_lost",)
+    failsafes: tuple[str, ...]  # e.g. ("sim_lost",), ("gcs_lost",), ("nav_diverged",)
     comm_errors: int
     sim_frames: int
     sim_retransmissions: int
+    # The navigation filter: a divergence episode in progress (from the failed innovation test
+    # until it is localised again) and the window mean of its normalised innovation squared
+    # (dimensionless; null until enough pings). Defaults: payloads from before these fields.
+    diverged: bool = False
+    nis_mean: float = math.nan
 
 
 @dataclass(frozen=True, kw_only=True)

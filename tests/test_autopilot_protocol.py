@@ -390,6 +390,43 @@ def test_telemetry_packs_and_uses_the_estimate():
     assert [len(c.text) for c in chunks] == [50, 50, 20] and {c.id for c in chunks} == {7}
 
 
+def test_local_position_ned_cov_carries_the_covariance_in_ned():
+    from autopilot.localizer import NavEstimate
+    import numpy as np
+
+    toy = load_map("toy")
+    # Asymmetric on purpose: var(east) 4, var(north) 1, cov 0.5 -> x = north first.
+    cov_en = np.array([[4.0, 0.5], [0.5, 1.0]])
+    est = NavEstimate(east_m=30.0, north_m=20.0, theta_rad=math.pi / 2, u_m_s=1.0, v_m_s=0.0,
+                      covariance_en_m2=cov_en, theta_sigma_rad=0.01, ess=150.0, ess_fraction=0.75,
+                      spread_m=4.2, localised=True, samples_since_resample=3)
+    state = VehicleState(sysid=1, sim_time_us=98_765_432, estimate=est, depth_m=19.0)
+    assert telemetry.local_position_ned_cov(VehicleState(sysid=1), toy) is None  # nothing honest yet
+    msg = telemetry.local_position_ned_cov(state, toy)
+    # Through the wire: pack as the autopilot does, parse as a ground station does.
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    parsed = mavlink.MAVLink(None).parse_char(msg.pack(mav))
+    assert parsed.get_type() == "LOCAL_POSITION_NED_COV" and parsed.time_usec == 98_765_432  # the frame's time
+    assert parsed.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT
+    assert (parsed.x, parsed.y, parsed.z) == pytest.approx((20.0, 30.0, 19.0))  # north, east, depth
+    assert parsed.vx == pytest.approx(1.0, abs=1e-6) and parsed.vy == pytest.approx(0.0, abs=1e-6)  # heading north
+    cov = parsed.covariance
+    assert len(cov) == 45
+    # Row-major upper triangle of the 9x9 (x, y, z, vx, ...): [0] = (x, x), [1] = (x, y), [9] = (y, y).
+    assert (cov[0], cov[1], cov[9]) == pytest.approx((1.0, 0.5, 4.0))
+    assert telemetry.cov_index(1, 1) == 9 and telemetry.cov_index(2, 2) == 17 and telemetry.cov_index(8, 8) == 44
+    assert all(math.isnan(c) for i, c in enumerate(cov) if i not in (0, 1, 9))  # not estimated
+    # On the position messages' schedule, and streamable / requestable like them.
+    s = StreamScheduler(now_s=0.0)
+    cov_id, lpn_id = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED_COV, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    assert s.interval_s(cov_id) == s.interval_s(lpn_id) == s.interval_s(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+    for now in (0.0, 0.25, 0.5, 0.75):
+        due = s.due(now)
+        assert (cov_id in due) == (lpn_id in due) == (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT in due)
+    assert s.set_interval_us(cov_id, 10_000, 1.0) is None and s.interval_s(cov_id) == 0.01
+    assert cov_id in telemetry.BUILDERS
+
+
 def test_tlog_round_trip(tmp_path):
     path = tmp_path / "t.tlog"
     clock = iter(range(1_700_000_000, 1_700_000_100))

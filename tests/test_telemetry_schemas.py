@@ -38,7 +38,7 @@ UNITLESS = {
     "ess", "ess_fraction", "n_particles", "localised", "route_id", "planner", "waypoints_en_m",
     "waypoints_latlon_deg", "active_index", "finished", "state", "mode", "armed", "current_item", "item_count",
     "mission_state", "opaque_id", "prearm_problem", "failsafes", "comm_errors", "sim_frames", "sim_retransmissions",
-    "system_id",
+    "system_id", "diverged", "nis_mean",
     "role", "version", "pid", "published", "dropped", "send_errors", "keys", "nav", "mission", "health", "truth",
 } | {f"{n}_ok" for n in ("sim_link", "gcs_link", "imu", "compass", "pressure", "gps", "sonar", "prearm", "motors")}
 
@@ -54,8 +54,8 @@ def nav(**kw) -> NavEstimateV1:
 def samples() -> list:
     health = HealthV1(time_s=3.0, sim_link_ok=True, gcs_link_ok=False, imu_ok=True, compass_ok=True, pressure_ok=True,
                       gps_ok=False, sonar_ok=True, localised=True, prearm_ok=False, motors_ok=True,
-                      prearm_problem="filter not localised", failsafes=("gcs_lost",), comm_errors=2, sim_frames=10,
-                      sim_retransmissions=1)
+                      prearm_problem="filter not localised", failsafes=("gcs_lost", "nav_diverged"), comm_errors=2,
+                      sim_frames=10, sim_retransmissions=1, diverged=True, nis_mean=14.5)
     mission = MissionStateV1(time_s=3.0, state="following", mode="AUTO", armed=True, current_item=2, item_count=5,
                              mission_state="active", opaque_id=0xDEADBEEF, goal_east_m=60.0, goal_north_m=25.0,
                              goal_depth_m=20.0, distance_to_goal_m=12.5)
@@ -266,6 +266,14 @@ def test_route_setpoint_mission_health_sonar_adapters():
                 motors=True)
     h = adapters.health_message(health, time_s=1.0, sim_lost=True, gcs_lost=False, prearm_problem="simulator lost")
     assert h.failsafes == ("sim_lost",) and not h.sim_link_ok and h.gcs_link_ok
+    assert not h.diverged and math.isnan(h.nis_mean)
+    h = adapters.health_message(health, time_s=1.0, sim_lost=False, gcs_lost=False, prearm_problem=None,
+                                nav_diverged=True, nis_mean=23.5)
+    assert h.failsafes == ("nav_diverged",) and h.diverged and h.nis_mean == 23.5
+    assert HealthV1.from_json_bytes(h.to_json_bytes()) == h
+    # A payload from before the divergence fields still decodes (they have defaults).
+    old = {k: v for k, v in json.loads(h.to_json_bytes()).items() if k not in ("diverged", "nis_mean")}
+    assert not HealthV1.from_dict(old).diverged
     s = adapters.sonar_message(time_s=1.0, range_m=math.nan, depth_m=20.0, max_range_m=100.0)
     assert s.range_m is None and s.seafloor_depth_m is None
     s = adapters.sonar_message(time_s=1.0, range_m=9.5, depth_m=20.0, max_range_m=100.0)

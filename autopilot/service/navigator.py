@@ -29,7 +29,26 @@ cruise speed (DO_CHANGE_SPEED). Leaving AUTO or disarming pauses an active missi
 leg's) for telemetry.
 
 Parameters (:mod:`~autopilot.service.tuning`): the core is rebuilt with the current PF_* and
-GUID_* values at each GPS reset, the planner reads PLN_* and NAV_DEPTH per goal.
+GUID_* values at each GPS reset, the planner reads PLN_* and NAV_DEPTH per goal. The filter is the
+map's flight profile's (:func:`mission.flight_profile.profile_for`) with the PF_* overrides; the
+compass heading of every frame goes to the filter (fused where the profile fuses it: survey maps).
+
+Rest calibration: the surface fix is complete (and arming possible) after the longer of the
+averaging time (``SurfaceFixParams.settle_s``) and the profile's IMU calibration time
+(``FlightProfile.calibration_s``: 20 s toy, 60 s regional, 120 s survey), so the IMU biases the
+dive starts with were measured over at least that long at rest.
+
+Divergence (:meth:`Navigator._watch_divergence`): when the filter fails its innovation test
+(``NavEstimate.diverged``) or its weights collapse onto a few particles while the cloud is small
+(the ESS collapse ``NavEstimate.localised`` reflects), a divergence episode begins: one CRITICAL
+notice, then the FS_NAV_ACTION: 0 re-spreads the cloud around its estimate (sigma = max(3 x the
+spread reported before the divergence, 5 map cells), heading 0.2 rad) and flies on, again at most
+once per FS_NAV_RESPREAD seconds of simulation time while the filter stays inconsistent; 1 asks
+the service to surface (:meth:`Navigator.take_surface_request`: the service switches to SURFACE,
+as for a lost ground station), where the GPS fix resets the filter. The episode ends when the
+filter has been localised again for ``LOCALISED_DEBOUNCE_S`` (as long as the localisation watch
+waits before it announces "Localised"), so a filter that touches "localised" between two failed
+tests stays in one episode (one CRITICAL notice).
 """
 
 from __future__ import annotations
@@ -58,6 +77,7 @@ from autopilot.service import tuning
 from autopilot.service.commander import Mode
 from autopilot.service.surface_fix import AveragedFix, SurfaceFixAverager, SurfaceFixParams
 from mission.bathymetry import BathymetryMap
+from mission.flight_profile import profile_for
 from mission.mission_items import MissionPlan
 from mission.vehicle_interface import ActuatorCommand, SensorSample
 
@@ -70,6 +90,9 @@ LOCALISED_DEBOUNCE_S = 3.0  # simulation time a change of the localised flag mus
 LOCALISED_WATCH_S = 0.2  # how often (simulation time) the localised flag is looked at
 ZERO_COMMAND = ActuatorCommand(thrust_n=0.0, yaw_torque_n_m=0.0, depth_cmd_m=0.0)
 MISSION_STEP_S = 0.1  # simulation time between mission-executor updates (it costs an estimate)
+RESPREAD_SPREAD_FACTOR = 3.0  # re-spread sigma: this x the spread reported before the divergence ...
+RESPREAD_MIN_CELLS = 5.0  # ... and at least this many map cells
+RESPREAD_THETA_SIGMA_RAD = 0.2  # heading sigma of a re-spread (a divergence may come from the heading)
 
 Notice = tuple[int, str]  # (MAV_SEVERITY, text)
 
@@ -100,6 +123,17 @@ class Goal:
     north_m: float
     depth_m: float
     route: PlannedRoute
+
+
+@dataclass(frozen=True, kw_only=True)
+class Divergence:
+    """A divergence episode: from the first failed test until the filter is localised again."""
+
+    start_s: float  # simulation time it was detected
+    reason: str  # "innovation test failed (NIS 12.3 > 1.2)" or the ESS collapse
+    spread_before_m: float  # the spread the filter reported when it was last localised
+    respreads: int = 0  # re-spreads in this episode (FS_NAV_ACTION 0)
+    surfacing: bool = False  # FS_NAV_ACTION 1 asked the service to surface
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,11 +192,22 @@ class Navigator:
         rng: np.random.Generator,
         *,
         surface: SurfaceFixParams = SurfaceFixParams(),
+        calibration_s: float | None = None,
     ) -> None:
+        """``calibration_s``: the IMU rest calibration arming waits for (None: the map's flight
+        profile's); the surface fix completes after max(surface.settle_s, calibration_s)."""
         self._map = bathymetry
         self._params = params
         self._rng = rng
         self._core: AutopilotCore | None = None
+        self._calibration_s = profile_for(bathymetry).calibration_s if calibration_s is None else float(calibration_s)
+        if not (math.isfinite(self._calibration_s) and self._calibration_s >= 0):
+            raise ValueError(f"calibration_s must be finite and >= 0, got {calibration_s!r}")
+        # One notion of "complete" for the fix and the calibration: the lockstep idle hold stops
+        # simulation time once the fix is complete, so a calibration still running then would
+        # never finish and arming would wait forever.
+        self._fix_settle_s = surface.settle_s
+        surface = replace(surface, settle_s=max(surface.settle_s, self._calibration_s))
         self._averager = SurfaceFixAverager(surface)
         self._surface_params = surface
         self._notices: list[Notice] = []
@@ -186,6 +231,11 @@ class Navigator:
         self._home_frozen = False
         self._announced_localised: bool | None = None
         self._flag_since_s = math.nan
+        self._divergence: Divergence | None = None
+        self._spread_before_m = math.nan  # the spread at the last watch the filter was localised
+        self._recovered_since_s = math.nan  # localised again since (ends an episode after the debounce)
+        self._last_respread_s = -math.inf
+        self._surface_request: str | None = None
         self._calibration = ImuCalibration()
         self._bias_sigmas: tuple[float, float] | None = None
         self._imu_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -260,6 +310,22 @@ class Navigator:
     def surface_fix_complete(self) -> bool:
         return self._averager.complete
 
+    @property
+    def calibration_s(self) -> float:
+        """The rest calibration arming waits for (simulation seconds)."""
+        return self._calibration_s
+
+    @property
+    def divergence(self) -> Divergence | None:
+        """The divergence episode in progress, or None (see the module docstring)."""
+        return self._divergence
+
+    def take_surface_request(self) -> str | None:
+        """The STATUSTEXT of a surfacing the navigator asks for (FS_NAV_ACTION 1), once; None if
+        there is none. The service switches to SURFACE on it (the mode is not the navigator's)."""
+        out, self._surface_request = self._surface_request, None
+        return out
+
     def gps_age_s(self, now_s: float) -> float:
         return now_s - self._gps_time_s
 
@@ -323,7 +389,12 @@ class Navigator:
         if self._core is None:
             return "no position yet (waiting for a GPS fix)"
         if self._last_sample.gps is not None and not self._averager.complete:
-            return f"surface fix settling ({self._averager.duration_s():.0f}/{self._surface_params.settle_s:.0f} s)"
+            done, needed = self._averager.duration_s(), self._surface_params.settle_s
+            if self._calibration_s > self._fix_settle_s:  # the IMU calibration is what takes longest
+                return f"IMU calibrating ({done:.0f}/{needed:.0f} s)"
+            return f"surface fix settling ({done:.0f}/{needed:.0f} s)"
+        if self._divergence is not None:
+            return f"navigation diverged: {self._divergence.reason}"
         est = self.estimate
         if est is None or not est.localised:
             return "not localised"
@@ -400,6 +471,10 @@ class Navigator:
         self._last_time_s = math.nan
         self._last_watch_s = -math.inf
         self._flag_since_s = math.nan
+        self._divergence = None  # its times were of the old simulation
+        self._surface_request = None
+        self._recovered_since_s = math.nan
+        self._last_respread_s = -math.inf
         self._last_average = None
         self._calibration = ImuCalibration()
         self._last_active_command_s = -math.inf  # a restarted simulator starts at rest
@@ -434,8 +509,9 @@ class Navigator:
         self.imu_ok = all(math.isfinite(v) for v in (sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s))
         step_cmd: ActuatorCommand | None = None
         if self._core is not None and math.isfinite(dt) and dt > 0 and self.imu_ok:
-            # Predict + update + guidance on the new estimate (when a route is set).
-            step_cmd = self._core.step(sample, dt)
+            # Predict + update (sonar, and the compass where the profile fuses it underwater) +
+            # guidance on the new estimate (when a route is set).
+            step_cmd = self._core.step(sample, dt, compass_theta_rad=compass_theta_rad)
         self._estimate_cache = None
         if sample.gps is not None:
             if self._on_fix(sample, compass_theta_rad):
@@ -446,6 +522,8 @@ class Navigator:
             self._last_average = None
         if self._core is not None and not t - self._last_watch_s < LOCALISED_WATCH_S:
             self._last_watch_s = t
+            if self._watch_divergence(t, armed=armed, mode=mode):
+                step_cmd = None  # the cloud was re-spread: guidance must run on the new estimate
             self._watch_localisation(t)
         self._command = self._decide(
             sample, mode=mode, armed=armed, manual=manual, wall_time_s=wall_time_s, step_cmd=step_cmd
@@ -482,6 +560,62 @@ class Navigator:
             else:
                 self._notices.append((mavlink.MAV_SEVERITY_WARNING, f"NOT localised (spread {est.spread_m:.1f} m)"))
 
+    def _watch_divergence(self, time_s: float, *, armed: bool, mode: Mode) -> bool:
+        """Detect a divergence and act on it (FS_NAV_ACTION); True if the cloud was re-spread."""
+        est = self.estimate
+        pf = self.filter
+        assert est is not None and pf is not None
+        # localised = small spread, no ESS collapse, innovation test passed: a small cloud that
+        # is not localised yet passes the test has collapsed onto a few particles.
+        collapsed = not est.localised and not est.diverged and est.spread_m <= pf.params.not_localised_spread_m
+        if not (est.diverged or collapsed):
+            if est.localised:
+                self._spread_before_m = est.spread_m
+            ep = self._divergence
+            if ep is not None:
+                # Over only once localised for as long as the announcement needs: a filter that
+                # touches "localised" between two failed tests is still the same episode.
+                if not est.localised:
+                    self._recovered_since_s = math.nan
+                elif not math.isfinite(self._recovered_since_s):
+                    self._recovered_since_s = time_s
+                elif time_s - self._recovered_since_s >= LOCALISED_DEBOUNCE_S:
+                    log.info("navigation recovered after %.1f s (%d re-spreads)", time_s - ep.start_s, ep.respreads)
+                    self._divergence = None
+            return False
+        self._recovered_since_s = math.nan
+        values = self._params.values()
+        action = int(values["FS_NAV_ACTION"])
+        if self._divergence is None:
+            if est.diverged:
+                mean, threshold, _ = pf.nis_status()
+                reason = f"innovation test failed (NIS {mean:.1f} > {threshold:.1f})"
+            else:
+                reason = f"particle weights collapsed (ESS < {100 * pf.params.min_ess_fraction:g} % of M)"
+            before = self._spread_before_m if math.isfinite(self._spread_before_m) else est.spread_m
+            surfacing = action == tuning.FS_NAV_SURFACE and armed and mode is not Mode.SURFACE
+            self._divergence = Divergence(start_s=time_s, reason=reason, spread_before_m=before, surfacing=surfacing)
+            log.error("navigation diverged at %.1f s: %s", time_s, reason)
+            self._notices.append((mavlink.MAV_SEVERITY_CRITICAL, f"Navigation diverged: {reason}"))
+            if surfacing:
+                self._surface_request = "Failsafe: navigation diverged, surfacing"
+        if action != tuning.FS_NAV_RESPREAD:
+            return False
+        # At most one re-spread per FS_NAV_RESPREAD, across episodes: a filter that stays
+        # inconsistent is not reset every frame.
+        if time_s - self._last_respread_s < float(values["FS_NAV_RESPREAD"]):
+            return False
+        ep = self._divergence
+        sigma_m = max(RESPREAD_SPREAD_FACTOR * ep.spread_before_m, RESPREAD_MIN_CELLS * self._map.cell_m)
+        pf.respread(sigma_m, sigma_theta_rad=RESPREAD_THETA_SIGMA_RAD)
+        self._estimate_cache = None
+        self._last_respread_s = time_s
+        self._divergence = replace(ep, respreads=ep.respreads + 1)
+        log.warning("navigation: particle cloud re-spread at %.1f s (sigma %.1f m)", time_s, sigma_m)
+        self._notices.append(
+            (mavlink.MAV_SEVERITY_WARNING, f"Navigation: re-spread the particle cloud (sigma {sigma_m:.0f} m)"))
+        return True
+
     def _on_fix(self, sample: SensorSample, compass_theta_rad: float) -> bool:
         """Use a GPS fix; True if the filter was reset."""
         fix = sample.gps
@@ -511,8 +645,11 @@ class Navigator:
         self._calibration = ImuCalibration()
         self._last_average = None
         est = self.estimate
-        if self._core is None or (est is not None and est.spread_m > 2.0 * accuracy):
-            # A fix says more than the filter: restart around it, keeping the IMU calibration.
+        lost = self._divergence is not None or (est is not None and not est.localised)
+        if self._core is None or lost or (est is not None and est.spread_m > 2.0 * accuracy):
+            # A fix says more than the filter, or than a filter that has lost the vehicle (e.g.
+            # surfaced after a divergence: its spread can be small and wrong): restart around
+            # it, keeping the IMU calibration.
             self._reset(east, north, theta, sigma_m=accuracy)
             if self._home_en_m is None:
                 self._home_en_m = (east, north)
@@ -539,7 +676,7 @@ class Navigator:
 
     def _config(self) -> AutopilotConfig:
         if self._config_version != self._params.version:
-            self._config_cache = tuning.autopilot_config(self._params.values())
+            self._config_cache = tuning.autopilot_config(self._params.values(), self._map)
             self._config_version = self._params.version
         return self._config_cache
 

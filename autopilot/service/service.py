@@ -143,7 +143,7 @@ class AutopilotService:
         self._store = ParamStore(config.state_dir / "params.json")
         self.params = ParamTable(
             tuning.param_specs(bathymetry),
-            validate=tuning.validate,
+            validate=tuning.validator(bathymetry),
             stored=self._store.load(),
             overrides=config.param_overrides(),
         )
@@ -307,6 +307,13 @@ class AutopilotService:
             log.debug("traceback", exc_info=True)
             cmd = ZERO_COMMAND
         self._after_decision()
+        surfacing = self.navigator.take_surface_request()
+        if surfacing is not None:  # FS_NAV_ACTION 1: the filter diverged (its notice went out above)
+            log.error("navigation diverged: failsafe SURFACE")
+            self._failsafe_surface(surfacing)
+            cmd = self.navigator.redecide(mode=self.commander.mode, armed=self.commander.armed, manual=self._manual,
+                                          wall_time_s=now)
+            self._after_decision()
         self._publish_frame(rx)
         if not self._ready:
             self._ready = True
@@ -403,7 +410,7 @@ class AutopilotService:
                     msg = zenoh_adapters.empty_route_message(time_s=t, route_id=0)
                 tm.publish(ROUTE, msg)
             est = st.estimate
-            failsafe = st.sim_lost or (st.gcs_lost and st.mode is Mode.SURFACE)
+            failsafe = st.sim_lost or ((st.gcs_lost or st.nav_surfacing) and st.mode is Mode.SURFACE)
             goal = self.navigator.goal
             tm.publish(MISSION, zenoh_adapters.mission_message(
                 time_s=t, mode=st.mode.name, armed=st.armed,
@@ -416,7 +423,8 @@ class AutopilotService:
                 opaque_id=int(st.mission_id) if st.mission_id else None))
             tm.publish(HEALTH, zenoh_adapters.health_message(
                 st.health, time_s=t, sim_lost=st.sim_lost, gcs_lost=st.gcs_lost, prearm_problem=self.prearm_problem(),
-                comm_errors=st.comm_errors, sim_frames=st.sim_frames, sim_retransmissions=st.sim_retransmissions))
+                comm_errors=st.comm_errors, sim_frames=st.sim_frames, sim_retransmissions=st.sim_retransmissions,
+                nav_diverged=st.nav_diverged, nis_mean=est.nis_mean if est is not None else math.nan))
         except Exception:
             self._ratelog(logging.WARNING, "zenoh-status", "telemetry publish failed")
             log.debug("traceback", exc_info=True)
@@ -457,13 +465,19 @@ class AutopilotService:
         timeout = self.params["FS_GCS_TIMEOUT"]
         if action is GcsLossAction.SURFACE:
             log.error("no ground-station heartbeat for %.1f s: failsafe SURFACE", timeout)
-            self.commander.force_mode(Mode.SURFACE)
-            self.navigator.clear_goal()
-            self._text(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: GCS lost ({timeout:g} s), SURFACE")
+            self._failsafe_surface(f"Failsafe: GCS lost ({timeout:g} s), SURFACE")
             self._wake()
         else:
             log.warning("no ground-station heartbeat for %.1f s: continuing (FS_GCS_ENABLE=0)", timeout)
             self._text(mavlink.MAV_SEVERITY_WARNING, f"GCS lost ({timeout:g} s): continuing")
+
+    def _failsafe_surface(self, text: str) -> None:
+        """A failsafe that surfaces (GCS loss with FS_GCS_ENABLE 1, a diverged filter with
+        FS_NAV_ACTION 1): mode SURFACE (the operator may change it again), the goal dropped (a
+        mission in AUTO pauses by leaving AUTO), a CRITICAL STATUSTEXT. The caller re-decides."""
+        self.commander.force_mode(Mode.SURFACE)
+        self.navigator.clear_goal()
+        self._text(mavlink.MAV_SEVERITY_CRITICAL, text)
 
     def _refresh_state(self) -> None:
         st = self.state
@@ -489,6 +503,11 @@ class AutopilotService:
         st.goal_en_m = (nav.goal.east_m, nav.goal.north_m) if nav.goal is not None else None
         st.home_en_m = nav.home_en_m
         st.active_route = nav.active_route
+        pf = nav.filter
+        if pf is not None:
+            st.not_localised_spread_m = pf.params.not_localised_spread_m
+        st.nav_diverged = nav.divergence is not None
+        st.nav_surfacing = st.nav_diverged and nav.divergence.surfacing
         self._refresh_mission_fields()
         st.sonar_range_m = sample.sonar_range_m if sample is not None else math.nan
         prearm = self.prearm_problem()

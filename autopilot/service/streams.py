@@ -28,6 +28,8 @@ DEFAULT_INTERVALS_S: dict[int, float | None] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.25,
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.25,
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.25,
+    # The estimate's covariance, on the position messages' schedule (same interval, same tick).
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED_COV: 0.25,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: 0.25,
     mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: 0.5,
     mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: 0.5,

@@ -8,6 +8,10 @@ Frames and conventions:
 - positions and velocities are the particle filter's ESTIMATE; lat/lon via the map's
   georeference; LOCAL_POSITION_NED has its origin at the map's local (0, 0), x = north,
   y = east, z = depth (down);
+- LOCAL_POSITION_NED_COV: the same estimate with the filter's 2x2 horizontal covariance (the
+  particles' weighted covariance of east/north, swapped into NED: x = north, y = east); the other
+  entries of the 9x9 upper triangle are NaN (not estimated); ``time_usec`` = simulation time of
+  the frame the estimate belongs to, ``estimator_type`` = MAV_ESTIMATOR_TYPE_AUTOPILOT;
 - yaw = pi/2 - theta (MAVLink: from north, clockwise; the paper: from east, counter-clockwise);
 - altitude = -depth (the sea surface is MSL 0 and home is at the surface), as ArduSub reports;
 - NAV_CONTROLLER_OUTPUT.alt_error = target altitude - altitude = depth - commanded depth (ArduSub);
@@ -300,6 +304,43 @@ def local_position_ned(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAV
     )
 
 
+COV_SIZE = 9  # LOCAL_POSITION_NED_COV: states x, y, z, vx, vy, vz, ax, ay, az
+
+
+def cov_index(row: int, col: int) -> int:
+    """Index of (row, col), row <= col, in the row-major upper triangle of a 9x9 matrix (the
+    layout of LOCAL_POSITION_NED_COV.covariance: row 0 is entries 0-8, row 1 entries 9-16, ...)."""
+    if not 0 <= row <= col < COV_SIZE:
+        raise ValueError(f"(row, col) = ({row}, {col}) is not in the 9x9 upper triangle")
+    return row * COV_SIZE - row * (row - 1) // 2 + (col - row)
+
+
+def local_position_ned_cov(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_message | None:
+    est = state.estimate
+    if est is None:
+        return None
+    vn, ve = _ground_velocity_ne(state)
+    cov_en = est.covariance_en_m2  # [[var_e, cov_en], [cov_en, var_n]]
+    cov = [math.nan] * (COV_SIZE * (COV_SIZE + 1) // 2)
+    cov[cov_index(0, 0)] = float(cov_en[1][1])  # x = north
+    cov[cov_index(0, 1)] = float(cov_en[0][1])  # north-east (symmetric)
+    cov[cov_index(1, 1)] = float(cov_en[0][0])  # y = east
+    return mavlink.MAVLink_local_position_ned_cov_message(
+        time_usec=state.sim_time_us,
+        estimator_type=mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+        x=est.north_m,
+        y=est.east_m,
+        z=_depth(state),
+        vx=vn,
+        vy=ve,
+        vz=state.depth_rate_m_s,
+        ax=math.nan,  # not estimated (the filter's state has no acceleration)
+        ay=math.nan,
+        az=math.nan,
+        covariance=cov,
+    )
+
+
 def vfr_hud(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_message | None:
     est = state.estimate
     if est is None:
@@ -452,6 +493,7 @@ BUILDERS: dict[int, Builder] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: attitude,
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: global_position_int,
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: local_position_ned,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED_COV: local_position_ned_cov,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: vfr_hud,
     mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: nav_controller_output,
     mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: position_target_global_int,

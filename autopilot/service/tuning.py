@@ -15,23 +15,35 @@ When a new value is used:
   takes its configuration at construction and a particle cloud cannot be moved into a new core,
   so they cannot change mid-dive.
 
-Defaults: the filter the autopilot core flies with (:func:`autopilot.core.terrain_nav_filter_params`:
-the paper's M = 200 and resampling period 130, plus per-particle IMU bias states), the paper's
-planner (alpha 0.3, lambda_G 100, lambda_c 1, gamma 1) and depth (20 m). GUID_LOOKAHEAD and
-GUID_ACC_RAD default to a scale of the map's cell size (4 m and 1 m on the 1 m toy grid, as
-``lauv-reproduce``; 400 m and 300 m on the 2 km Salish Sea grid).
+Defaults: the filter the autopilot core flies with on this map's kind of map
+(:func:`autopilot.core.filter_params_for` of :func:`mission.flight_profile.profile_for`): on the
+built-in toy and regional maps the paper's M = 200 and resampling period 130 plus per-particle IMU
+bias states (:func:`autopilot.core.terrain_nav_filter_params`); on survey maps (file maps with
+cells <= 50 m) 5000 particles, ESS resampling at M/2, the map's survey error as a state and the
+compass fused underwater. The PF_* values of the table are overrides of that profile's filter, so
+the settings no parameter exposes (process-noise densities, bias walks, the not-localised
+threshold) stay the profile's. The paper's planner (alpha 0.3, lambda_G 100, lambda_c 1, gamma 1)
+and depth (20 m). GUID_LOOKAHEAD and GUID_ACC_RAD default to a scale of the map's cell size (4 m
+and 1 m on the 1 m toy grid, as ``lauv-reproduce``; 400 m and 300 m on the 2 km Salish Sea grid).
+
+FS_NAV_ACTION (modelled on ArduSub's FS_EKF_ACTION) says what the navigator does when the filter
+fails its innovation test (:mod:`autopilot.service.navigator`): 0 re-spread the cloud and go on,
+at most once per FS_NAV_RESPREAD seconds of simulation time; 1 surface for a GPS fix.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Callable, Mapping
+from functools import partial
 
-from autopilot.core import AutopilotConfig, terrain_nav_filter_params
+from autopilot.core import AutopilotConfig, filter_params_for, terrain_nav_filter_params
 from autopilot.guidance import GuidanceParams
 from autopilot.localizer import ParticleFilterParams
 from autopilot.planner import PlannerParams
-from autopilot.service.params import ParamKind, ParamSpec
+from autopilot.service.params import ParamKind, ParamSpec, to_float32
 from mission.bathymetry import BathymetryMap
+from mission.flight_profile import profile_for
 
 AT_SURFACE = "at the next GPS fix at the surface"
 NEXT_GOAL = "with the next goal"
@@ -41,6 +53,10 @@ REAL = ParamKind.REAL32
 
 FS_GCS_CONTINUE = 0
 FS_GCS_SURFACE = 1
+FS_NAV_RESPREAD = 0  # FS_NAV_ACTION: re-spread the particle cloud and continue
+FS_NAV_SURFACE = 1  # FS_NAV_ACTION: surface for a GPS fix
+
+PF_PARTICLES_MAX = 100_000
 
 
 def default_lookahead_m(bathymetry: BathymetryMap) -> float:
@@ -51,24 +67,54 @@ def default_acceptance_radius_m(bathymetry: BathymetryMap) -> float:
     return max(1.0, 0.15 * bathymetry.cell_m)
 
 
+def _filter_builder(
+    bathymetry: BathymetryMap | None,
+) -> tuple[Callable[..., ParticleFilterParams], ParticleFilterParams]:
+    """(build(**overrides), the defaults) of the filter for this map's flight profile.
+
+    ``bathymetry=None``: the paper's maps' filter (:func:`terrain_nav_filter_params`), for callers
+    that have no map (it is also what the toy profile gives)."""
+    if bathymetry is None:
+        return terrain_nav_filter_params, terrain_nav_filter_params()
+    build = partial(filter_params_for, profile_for(bathymetry), bathymetry)
+    return build, build()
+
+
+def default_filter_params(bathymetry: BathymetryMap) -> ParticleFilterParams:
+    """The filter the PF_* defaults describe on this map (its flight profile's)."""
+    return _filter_builder(bathymetry)[1]
+
+
 def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
     """The table, in the order ground stations list it (grouped by prefix)."""
     big = 1e6
+    pf = default_filter_params(bathymetry)
     return [
         ParamSpec(name="SYSID_THISMAV", kind=INT, default=1, min_value=1, max_value=255, read_only=True,
                   description="MAVLink system id (read-only: set with --sysid)"),
         ParamSpec(name="NAV_DEPTH", kind=REAL, default=20.0, min_value=0.0, max_value=100.0, units="m",
                   takes_effect=NEXT_GOAL, description="mission depth a goal is flown at (positive down)"),
-        ParamSpec(name="PF_PARTICLES", kind=INT, default=200, min_value=10, max_value=20000,
+        ParamSpec(name="PF_PARTICLES", kind=INT, default=pf.n_particles, min_value=10, max_value=PF_PARTICLES_MAX,
                   takes_effect=AT_SURFACE, description="particle filter: number of particles M"),
-        ParamSpec(name="PF_SONAR_SIGMA", kind=REAL, default=0.5, min_value=0.01, max_value=100.0, units="m",
-                  takes_effect=AT_SURFACE, description="particle filter: sonar likelihood sigma_w (eq. 3)"),
-        ParamSpec(name="PF_RESAMPLE_PER", kind=INT, default=130, min_value=0, max_value=100000,
+        ParamSpec(name="PF_SONAR_SIGMA", kind=REAL, default=pf.sonar_sigma_m, min_value=0.01, max_value=100.0,
+                  units="m", takes_effect=AT_SURFACE,
+                  description="particle filter: sonar likelihood sigma_w (eq. 3)"),
+        ParamSpec(name="PF_RESAMPLE_PER", kind=INT, default=pf.resample_period or 0, min_value=0, max_value=100000,
                   takes_effect=AT_SURFACE, description="particle filter: resample every N samples (0 = never by period)"),
-        ParamSpec(name="PF_ESS_FRAC", kind=REAL, default=0.0, min_value=0.0, max_value=1.0,
-                  takes_effect=AT_SURFACE, description="particle filter: also resample when ESS < this * M (0 = off)"),
-        ParamSpec(name="PF_BIAS_EST", kind=INT, default=1, min_value=0, max_value=1,
+        ParamSpec(name="PF_ESS_FRAC", kind=REAL, default=pf.ess_threshold_fraction or 0.0, min_value=0.0,
+                  max_value=1.0, takes_effect=AT_SURFACE,
+                  description="particle filter: also resample when ESS < this * M (0 = off)"),
+        ParamSpec(name="PF_BIAS_EST", kind=INT, default=int(pf.estimate_imu_bias), min_value=0, max_value=1,
                   takes_effect=AT_SURFACE, description="particle filter: estimate IMU biases (1) or not (0, the paper)"),
+        ParamSpec(name="PF_MAP_SIGMA", kind=REAL, default=pf.map_sigma_m, min_value=0.0, max_value=100.0, units="m",
+                  takes_effect=AT_SURFACE,
+                  description="particle filter: the map's vertical error, 1 sigma (0 = a perfect map)"),
+        ParamSpec(name="PF_MAP_CORR", kind=REAL, default=pf.map_error_length_m, min_value=0.0, max_value=big,
+                  units="m", takes_effect=AT_SURFACE,
+                  description="particle filter: correlation length of the map error (0 = white, per ping)"),
+        ParamSpec(name="PF_COMPASS_SIG", kind=REAL, default=math.degrees(pf.compass_sigma_rad), min_value=0.0,
+                  max_value=180.0, units="deg", takes_effect=AT_SURFACE,
+                  description="particle filter: compass heading sigma underwater (0 = off: IMU-only heading)"),
         ParamSpec(name="PLN_AWARE", kind=INT, default=1, min_value=0, max_value=1, takes_effect=NEXT_GOAL,
                   description="planner: 1 localization-aware MDP route, 0 shortest route"),
         ParamSpec(name="PLN_ALPHA", kind=REAL, default=0.3, min_value=0.0, max_value=1.0, takes_effect=NEXT_GOAL,
@@ -93,18 +139,42 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
                   description="ground-station loss after this long without a GCS HEARTBEAT (wall clock)"),
         ParamSpec(name="FS_SIM_TIMEOUT", kind=REAL, default=2.0, min_value=0.1, max_value=600.0, units="s",
                   description="simulator loss after this long without a sensor frame (wall clock)"),
+        ParamSpec(name="FS_NAV_ACTION", kind=INT, default=FS_NAV_RESPREAD, min_value=0, max_value=1,
+                  description="navigation diverged (innovation test failed): 0 re-spread the particles, 1 surface"),
+        ParamSpec(name="FS_NAV_RESPREAD", kind=REAL, default=30.0, min_value=1.0, max_value=3600.0, units="s",
+                  description="FS_NAV_ACTION 0: at most one re-spread per this long (simulation time)"),
     ]
 
 
-def filter_params(values: Mapping[str, float]) -> ParticleFilterParams:
+def _real(values: Mapping[str, float], name: str, default: float) -> float:
+    """A REAL32 parameter. The table stores the profile's default rounded to float32, so a value
+    equal to that rounding IS the default and gets the profile's exact float64 value: the table's
+    defaults then build exactly the profile's filter (the same config, not a float32 neighbour)."""
+    value = float(values[name])
+    return default if to_float32(default) == value else value
+
+
+def _radians(values: Mapping[str, float], name: str, default_rad: float) -> float:
+    """A REAL32 parameter in degrees, as radians (the default kept exact, as in :func:`_real`)."""
+    value = float(values[name])
+    return default_rad if to_float32(math.degrees(default_rad)) == value else math.radians(value)
+
+
+def filter_params(values: Mapping[str, float], bathymetry: BathymetryMap | None = None) -> ParticleFilterParams:
+    """The filter of the map's flight profile with the table's PF_* values as overrides
+    (``bathymetry=None``: the paper's maps' filter)."""
+    build, base = _filter_builder(bathymetry)
     period = int(values["PF_RESAMPLE_PER"])
-    ess = float(values["PF_ESS_FRAC"])
-    return terrain_nav_filter_params(
+    ess = _real(values, "PF_ESS_FRAC", base.ess_threshold_fraction or 0.0)
+    return build(
         n_particles=int(values["PF_PARTICLES"]),
-        sonar_sigma_m=float(values["PF_SONAR_SIGMA"]),
+        sonar_sigma_m=_real(values, "PF_SONAR_SIGMA", base.sonar_sigma_m),
         resample_period=period if period > 0 else None,
         ess_threshold_fraction=ess if ess > 0 else None,
         estimate_imu_bias=bool(int(values["PF_BIAS_EST"])),
+        map_sigma_m=_real(values, "PF_MAP_SIGMA", base.map_sigma_m),
+        map_error_length_m=_real(values, "PF_MAP_CORR", base.map_error_length_m),
+        compass_sigma_rad=_radians(values, "PF_COMPASS_SIG", base.compass_sigma_rad),
     )
 
 
@@ -126,15 +196,20 @@ def planner_params(values: Mapping[str, float]) -> PlannerParams:
     )
 
 
-def autopilot_config(values: Mapping[str, float]) -> AutopilotConfig:
+def autopilot_config(values: Mapping[str, float], bathymetry: BathymetryMap | None = None) -> AutopilotConfig:
     return AutopilotConfig(
-        filter=filter_params(values),
+        filter=filter_params(values, bathymetry),
         guidance=guidance_params(values),
         vehicle_depth_m=float(values["NAV_DEPTH"]),
     )
 
 
-def validate(values: Mapping[str, float]) -> None:
+def validate(values: Mapping[str, float], bathymetry: BathymetryMap | None = None) -> None:
     """Raise the components' ValueError if the table would not build their configurations."""
-    autopilot_config(values)
+    autopilot_config(values, bathymetry)
     planner_params(values)
+
+
+def validator(bathymetry: BathymetryMap) -> Callable[[Mapping[str, float]], None]:
+    """``validate`` for this map, as ``ParamTable(validate=...)`` takes it."""
+    return partial(validate, bathymetry=bathymetry)

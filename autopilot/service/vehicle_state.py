@@ -46,6 +46,9 @@ class VehicleState:
     initialised: bool = False  # the filter has a pose (after the first GPS fix)
     estimate: NavEstimate | None = None
     not_localised_spread_m: float = 5.0  # the filter's threshold (ESTIMATOR_STATUS ratio)
+    # A divergence episode in progress (Navigator.divergence), and whether it surfaced the vehicle.
+    nav_diverged: bool = False
+    nav_surfacing: bool = False
     depth_m: float = math.nan
     depth_rate_m_s: float = 0.0
     depth_cmd_m: float = 0.0
