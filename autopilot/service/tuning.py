@@ -115,6 +115,9 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
         ParamSpec(name="PF_COMPASS_SIG", kind=REAL, default=math.degrees(pf.compass_sigma_rad), min_value=0.0,
                   max_value=180.0, units="deg", takes_effect=AT_SURFACE,
                   description="particle filter: compass heading sigma underwater (0 = off: IMU-only heading)"),
+        ParamSpec(name="PF_CMP_DEV_SIG", kind=REAL, default=math.degrees(pf.compass_bias_sigma_rad), min_value=0.0,
+                  max_value=45.0, units="deg", takes_effect=AT_SURFACE,
+                  description="particle filter: prior sigma of the compass's constant deviation (a state; 0 = none)"),
         ParamSpec(name="PLN_AWARE", kind=INT, default=1, min_value=0, max_value=1, takes_effect=NEXT_GOAL,
                   description="planner: 1 localization-aware MDP route, 0 shortest route"),
         ParamSpec(name="PLN_ALPHA", kind=REAL, default=0.3, min_value=0.0, max_value=1.0, takes_effect=NEXT_GOAL,
@@ -175,6 +178,7 @@ def filter_params(values: Mapping[str, float], bathymetry: BathymetryMap | None 
         map_sigma_m=_real(values, "PF_MAP_SIGMA", base.map_sigma_m),
         map_error_length_m=_real(values, "PF_MAP_CORR", base.map_error_length_m),
         compass_sigma_rad=_radians(values, "PF_COMPASS_SIG", base.compass_sigma_rad),
+        compass_bias_sigma_rad=_radians(values, "PF_CMP_DEV_SIG", base.compass_bias_sigma_rad),
     )
 
 
