@@ -223,7 +223,7 @@ class ParticleFilterParams:
     # the last nis_window_s seconds; the filter is flagged "diverged" when the mean exceeds the
     # chi-square quantile nis_quantile with as many degrees of freedom as independent map
     # patches in the window (>= 1). 0 = off.
-    nis_window_s: float = 10.0
+    nis_window_s: float = 5.0
     nis_quantile: float = 0.99
     nis_min_pings: int = 10  # no verdict from fewer pings in the window
     dtype: str = "float64"  # or "float32" (halves memory; the random stream is the same)
@@ -747,7 +747,13 @@ class ParticleFilter:
         gain = prior[:, 0] / total
         self._mb_cov = prior - np.outer(gain, gain) * total
         self._mb_step = (phi, gain)
-        return total, total
+        # The NIS test uses the MARGINAL variance of a ping (sonar^2 + map^2) and a prediction
+        # without the map-error state: b can absorb any slowly varying misfit (it is what lets
+        # a lost cloud explain metres of difference), so only the unconditioned innovation tells
+        # a wrong place from a wrong map. With the conditional variance (P_b + sonar^2, ~0.2 m)
+        # a rightly estimated 0.5 m map error read as a 2.5-sigma innovation: false alarms on
+        # a consistent filter (measured on the harbour).
+        return total, sonar2 + map2
 
     def _map_error_prior(self) -> np.ndarray:
         """Stationary covariance of (b, db/ds): diag(sigma^2, sigma^2 / L^2)."""

@@ -43,6 +43,7 @@ from mission.mission_protocol import (
     Step,
     opaque_id_of,
 )
+from mission.statustext import StatustextAssembler
 
 log = logging.getLogger(__name__)
 
@@ -183,9 +184,19 @@ class Session:
         self.clock = clock
         self.target_system = target_system
         self.on_message = on_message
+        # Whole STATUSTEXTs as they complete (long ones come in 50-character chunks), and who
+        # wants them as they do (the monitor's status line).
+        self.on_text: Callable[[int, str, float], None] | None = None
         self.next_heartbeat_s = -math.inf
         self.texts: list[tuple[int, str]] = []
         self.latest: dict[int, mavlink.MAVLink_message] = {}
+        self._assembler = StatustextAssembler()
+
+    def _keep_texts(self, texts, now_s: float) -> None:
+        for t in texts:
+            self.texts.append((t.severity, t.text))
+            if self.on_text is not None:
+                self.on_text(t.severity, t.text, now_s)
 
     def _heartbeat_if_due(self) -> None:
         now = self.clock()
@@ -215,12 +226,12 @@ class Session:
             if self.target_system is not None and msg.get_srcSystem() != self.target_system:
                 continue
             if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
-                text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
-                self.texts.append((int(msg.severity), text.rstrip("\x00")))
+                self._keep_texts(self._assembler.add_message(msg, now_s=now), now)
             self.latest[msg.get_msgId()] = msg
             if self.on_message is not None:
                 self.on_message(msg, now)
             out.append(msg)
+        self._keep_texts(self._assembler.poll(now), now)  # a text whose end was lost
         return out
 
     def wait_for_vehicle(self, timeout_s: float) -> int:
@@ -448,9 +459,11 @@ class StatusBoard:
             self.nav, self.nav_s = msg, now_s
         elif msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
             self.sys_status = msg
-        elif msg_id == mavlink.MAVLINK_MSG_ID_STATUSTEXT and msg.severity <= mavlink.MAV_SEVERITY_WARNING:
-            text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
-            self.warnings.append((now_s, text.rstrip("\x00")))
+        # STATUSTEXT: whole texts come through add_text (Session.on_text), not chunk by chunk.
+
+    def add_text(self, severity: int, text: str, now_s: float) -> None:
+        if severity <= mavlink.MAV_SEVERITY_WARNING:
+            self.warnings.append((now_s, text))
             del self.warnings[:-3]
 
     def line(self, now_s: float) -> str:
@@ -503,6 +516,7 @@ def do_monitor(session: Session, config: CliConfig, out: IO[str], err: IO[str]) 
     for msg in session.latest.values():
         board.update(msg, session.clock())
     session.on_message = board.update
+    session.on_text = board.add_text
     tty = out.isatty()
     start = session.clock()
     next_line = start

@@ -37,6 +37,7 @@ from mission.cli_types import (
 )
 from mission.bathymetry import BathymetryMap, MapError
 from mission.builtin_maps import SALISH_START_EN_M, TOY_START_EN_M
+from mission.flight_profile import TABLE1_SAMPLE_TIME_S, imu_noise_scale
 from mission.maps import BUILTIN_MAPS, load_map
 from sim_vehicle.dynamics import LauvParams, LauvState
 from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig, seed_streams
@@ -128,7 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_int_in(0, 2**63 - 1), default=0, metavar="N",
                    help="random seed of every sensor noise stream and of the world's error field (default 0)")
     p.add_argument("--dt", type=_dt_usec, default=100_000, metavar="SECONDS",
-                   help="physics step / sample time, a whole number of microseconds (default 0.1)")
+                   help="physics step / sample time, a whole number of microseconds (default 0.1). The IMU's "
+                        f"Table 1 sigmas are per sample at {TABLE1_SAMPLE_TIME_S:g} s: at another dt they are "
+                        f"scaled by sqrt({TABLE1_SAMPLE_TIME_S:g} / dt) (the same noise density; 1 at "
+                        f"{TABLE1_SAMPLE_TIME_S:g} s, 0.45 at 0.1 s); biases are not scaled")
     g = p.add_argument_group("start pose")
     g.add_argument("--start-east", type=_finite, metavar="M",
                    help="start east in the map frame (default: the map's start, toy 15; a file map's centre)")
@@ -200,7 +204,7 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         sonar = SonarParams(dropout_probability=a.sonar_dropout, max_range_m=a.sonar_max_range)
     except ValueError as exc:
         parser.error(f"argument --sonar-max-range: {exc}")
-    imu = ImuNoise(extra_accel_bias_m_s2=a.imu_accel_bias, extra_gyro_bias_rad_s=a.imu_gyro_bias)
+    imu = imu_noise_for(a.dt / 1e6, extra_accel_bias_m_s2=a.imu_accel_bias, extra_gyro_bias_rad_s=a.imu_gyro_bias)
     max_depth_m = LauvParams().max_depth_m
     if a.start_depth > max_depth_m:
         parser.error(f"argument --start-depth: must be <= {max_depth_m:g} m (the LAUV rating), got {a.start_depth:g}")
@@ -238,6 +242,24 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         world_spec=a.world,
         server=server,
         log_level=a.log_level,
+    )
+
+
+def imu_noise_for(dt_s: float, **extra_biases: float) -> ImuNoise:
+    """Table 1's IMU sampled every ``dt_s``: per-sample sigmas x imu_noise_scale(dt_s).
+
+    The paper's sigmas are per sample at 50 Hz (mission.flight_profile); an IMU sampled slower
+    averages more internal samples into each reading, so its per-sample noise is smaller and its
+    noise density (what the autopilot's filter models) stays the same. Biases do not average out.
+    """
+    table1 = ImuNoise()
+    scale = imu_noise_scale(dt_s)
+    return ImuNoise(
+        accel_bias_m_s2=table1.accel_bias_m_s2,
+        accel_sigma_m_s2=table1.accel_sigma_m_s2 * scale,
+        gyro_bias_rad_s=table1.gyro_bias_rad_s,
+        gyro_sigma_rad_s=table1.gyro_sigma_rad_s * scale,
+        **extra_biases,
     )
 
 

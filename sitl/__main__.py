@@ -2,13 +2,21 @@
 
 With no arguments it flies the toy map from the simulator's start (15, 15) to the paper's goal
 (60, 25) and writes ``out/sitl/results.json`` (the ``lauv-reproduce`` fields plus the real-time
-factor) and ``out/sitl/run_sitl-toy.png``. ``--mission FILE`` (a QGroundControl .plan or QGC WPL
-file, e.g. ``examples/toy-mission.plan``) uploads that mission and flies it in AUTO instead.
+factor, the filter's consistency and the CRLB) and ``out/sitl/run_sitl-toy.png``. ``--mission
+FILE`` (a QGroundControl .plan or QGC WPL file, e.g. ``examples/toy-mission.plan``) uploads that
+mission and flies it in AUTO instead. Any map flies (``--map FILE``, a start and a goal on it):
+sample time, calibration, cruise speed, sonar range, the simulated world's error, the goal radius
+and the time budget come from the map's flight profile (:mod:`mission.flight_profile`).
+
+Exit status: 0 the goal was reached (the truth came within the profile's goal radius without
+grounding); 3 it was not, or the autopilot refused it (one line on stderr says why); 2 bad
+arguments (before anything starts); 1 a process or link failure.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import shutil
@@ -18,14 +26,40 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from mission.cli_types import finite as _finite, non_negative as _non_negative
-from mission.bathymetry import MapError
+from autopilot.service.tuning import param_specs
+from mission.bathymetry import BathymetryMap, MapError
+from mission.cli_types import finite as _finite, int_in as _int_in, non_negative as _non_negative, positive as _positive
+from mission.flight_profile import FlightProfile, profile_for
 from mission.maps import load_map
-from sitl.evaluation import evaluate, read_trajectories, write_results
-from sitl.mission import DEFAULT_DT_S, DEFAULT_GOAL_RADIUS_M, FlightConfig, FlightLog, fly, route_array, temporary_work_dir
+from sim_vehicle.__main__ import _dt_usec as _sim_dt_usec  # lauv-sim's own rule for --dt
+from sim_vehicle.dynamics import LauvParams
+from sim_vehicle.world import world_difference_m
+from sitl.evaluation import consistency, crlb_rmse_m, evaluate, read_trajectories, write_results
+from sitl.mission import (
+    PLANNERS,
+    FlightConfig,
+    FlightLog,
+    GoalRefusedError,
+    flight_goal_en_m,
+    flight_start_en_m,
+    fly,
+    route_array,
+    simulated_world,
+    simulator_args,
+    temporary_work_dir,
+)
 from telemetry.options import DEFAULT_ENDPOINT, TelemetryConfigError, add_zenoh_arguments, child_arguments, options_from_args
 
 log = logging.getLogger("sitl")
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+EXIT_NOT_REACHED = 3
+
+
+class UsageError(ValueError):
+    """A bad argument found before anything starts (exit status 2)."""
 
 
 @dataclass(frozen=True)
@@ -36,23 +70,63 @@ class _Route:
     planner: str
 
 
+def _count(text: str) -> int:
+    try:
+        value = int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def _sample_time(text: str) -> float:
+    """--dt in seconds, by lauv-sim's rule (> 0, at most its maximum, whole microseconds)."""
+    return _sim_dt_usec(text) / 1e6
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lauv-sitl", description=__doc__.split("\n\n")[0])
     p.add_argument("--map", default="toy", metavar="NAME|FILE", help="bathymetry map for both processes (default toy)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulator and of the autopilot's filter (default 0)")
-    p.add_argument("--particles", type=int, default=200, help="particles M (default 200)")
-    p.add_argument("--goal-east", type=_finite, metavar="M", help="goal east in the map frame (default: the map's goal)")
-    p.add_argument("--goal-north", type=_finite, metavar="M", help="goal north in the map frame")
-    p.add_argument("--goal-lat", type=_finite, metavar="DEG", help="goal latitude (instead of east/north)")
-    p.add_argument("--goal-lon", type=_finite, metavar="DEG", help="goal longitude")
+    p.add_argument("--seed", type=_int_in(0, 2**63 - 1), default=0, metavar="N",
+                   help="seed of the simulator (noise, world) and of the autopilot's filter (default 0)")
+    # The range is the autopilot's PF_PARTICLES (checked in config_from_args, its table is the truth).
+    p.add_argument("--particles", type=_count, default=None, metavar="N",
+                   help="particles M (parameter PF_PARTICLES; default: the autopilot's, from the map's profile)")
+    g = p.add_argument_group("start and goal")
+    g.add_argument("--start-east", type=_finite, metavar="M",
+                   help="start east in the map frame (default: lauv-sim's, toy (15, 15), a file map's centre)")
+    g.add_argument("--start-north", type=_finite, metavar="M", help="start north in the map frame")
+    g.add_argument("--start-lat", type=_finite, metavar="DEG", help="start latitude (instead of east/north)")
+    g.add_argument("--start-lon", type=_finite, metavar="DEG", help="start longitude")
+    g.add_argument("--start-heading-deg", type=_finite, metavar="DEG",
+                   help="start heading from north, clockwise (default: towards the goal; with --mission lauv-sim's)")
+    g.add_argument("--goal-east", type=_finite, metavar="M", help="goal east in the map frame (default: the map's goal)")
+    g.add_argument("--goal-north", type=_finite, metavar="M", help="goal north in the map frame")
+    g.add_argument("--goal-lat", type=_finite, metavar="DEG", help="goal latitude (instead of east/north)")
+    g.add_argument("--goal-lon", type=_finite, metavar="DEG", help="goal longitude")
+    g.add_argument("--depth", type=_non_negative, default=None, metavar="M",
+                   help="depth the goal is flown at, positive down (default: the autopilot's NAV_DEPTH, 20)")
+    g.add_argument("--planner", choices=list(PLANNERS), default=None,
+                   help="route planner (parameter PLN_AWARE; default: the autopilot's, localization-aware)")
     p.add_argument("--mission", type=Path, metavar="FILE",
                    help="fly this mission (.plan or QGC WPL, e.g. examples/toy-mission.plan) in AUTO instead of a goal")
-    p.add_argument("--dt", type=_finite, default=None, metavar="S",
-                   help=f"simulator sample time (default per map: {DEFAULT_DT_S}, else 0.1)")
-    p.add_argument("--speedup", type=_non_negative, default=0.0, metavar="X",
+    g = p.add_argument_group("simulation (defaults: the map's flight profile, mission/flight_profile.py)")
+    g.add_argument("--dt", type=_sample_time, default=None, metavar="S",
+                   help="sample time of the simulator and the filter (default: the profile's, toy 0.02, survey "
+                        "maps 0.1, regional 1); lauv-sim scales the IMU's per-sample noise with it")
+    g.add_argument("--speedup", type=_non_negative, default=0.0, metavar="X",
                    help="cap the simulation at X times real time (default 0 = as fast as possible)")
-    p.add_argument("--time-limit", type=_finite, default=None, metavar="S",
-                   help="simulation seconds of flight before giving up (default 3 x distance / speed + 120)")
+    g.add_argument("--time-limit", type=_positive, default=None, metavar="S",
+                   help="simulation seconds of flight before giving up (default: the profile's budget factor "
+                        "x planned route / cruise speed + 120)")
+    g.add_argument("--world-error-m", type=_non_negative, default=None, metavar="SIGMA",
+                   help="std of the smooth error the simulated seafloor has against the map (lauv-sim only; "
+                        "default: the profile's, 0.3 on survey maps, 0 on the toy)")
+    g.add_argument("--world-error-length-m", type=_positive, default=None, metavar="L",
+                   help="correlation length of that error (default: the profile's, 2 map cells)")
+    g.add_argument("--world", default=None, metavar="NAME|FILE",
+                   help="another grid as the simulated seafloor instead (lauv-sim only; the autopilot has --map)")
     p.add_argument("--out", type=Path, default=Path("out/sitl"), help="output directory (default out/sitl)")
     p.add_argument("--keep-logs", action="store_true",
                    help="keep the tlog and both processes' logs in OUT/logs (default: a temporary directory, removed)")
@@ -74,13 +148,115 @@ def zenoh_child_args(args: argparse.Namespace) -> tuple[list[str], list[str]]:
     return child_arguments(options_from_args(args))
 
 
-def summarise(name: str, map_name: str, flight: FlightLog, result, *, seed: int, goal_radius_m: float,
-              dt_s: float, particles: int) -> dict:
+# --- validation: everything checked before a process starts ---------------------------------------
+def _pair(args: argparse.Namespace, a: str, b: str) -> tuple[float, float] | None:
+    x, y = getattr(args, a), getattr(args, b)
+    if x is None and y is None:
+        return None
+    if x is None or y is None:
+        raise UsageError(f"give both --{a.replace('_', '-')} and --{b.replace('_', '-')}")
+    return (float(x), float(y))
+
+
+def _position(args: argparse.Namespace, what: str) -> tuple[tuple[float, float] | None, tuple[float, float] | None]:
+    """(east/north, lat/lon) of --WHAT-east/--WHAT-north or --WHAT-lat/--WHAT-lon; at most one."""
+    en = _pair(args, f"{what}_east", f"{what}_north")
+    ll = _pair(args, f"{what}_lat", f"{what}_lon")
+    if en is not None and ll is not None:
+        raise UsageError(f"give the {what} as --{what}-east/--{what}-north or as --{what}-lat/--{what}-lon, not both")
+    if ll is not None and not (-90.0 <= ll[0] <= 90.0 and -180.0 <= ll[1] <= 180.0):
+        raise UsageError(f"--{what}-lat/--{what}-lon: {ll[0]:g}, {ll[1]:g} is not a latitude/longitude")
+    return en, ll
+
+
+def _check_on_map(bathy: BathymetryMap, what: str, en: tuple[float, float], given_as: str) -> None:
+    e0, e1, n0, n1 = bathy.extent_m
+    where = f"({en[0]:.1f}, {en[1]:.1f}) m"
+    if not (math.isfinite(en[0]) and math.isfinite(en[1]) and e0 <= en[0] <= e1 and n0 <= en[1] <= n1):
+        raise UsageError(f"the {what} {where} ({given_as}) is off map {bathy.name} "
+                         f"(east {e0:g}..{e1:g} m, north {n0:g}..{n1:g} m)")
+    if not math.isfinite(float(bathy.depth_at(*en))):
+        raise UsageError(f"the {what} {where} ({given_as}) is over land or no data on map {bathy.name}")
+
+
+def config_from_args(args: argparse.Namespace, bathy: BathymetryMap, *, work_dir: Path,
+                     zenoh: tuple[list[str], list[str]] = ([], [])) -> FlightConfig:
+    """The flight the arguments ask for, on ``bathy``; UsageError (one line) if they cannot fly."""
+    profile: FlightProfile = profile_for(bathy)
+    start_en, start_ll = _position(args, "start")
+    goal_en, goal_ll = _position(args, "goal")
+    if args.mission is not None:
+        if goal_en is not None or goal_ll is not None:
+            raise UsageError("give --mission or a goal, not both")
+        if args.depth is not None:
+            raise UsageError("--depth is the goal's depth: a mission's items carry their own")
+        if not args.mission.is_file():
+            raise UsageError(f"--mission: {args.mission}: no such file")
+    if args.particles is not None:
+        spec = next(s for s in param_specs(bathy) if s.name == "PF_PARTICLES")
+        if not spec.min_value <= args.particles <= spec.max_value:
+            raise UsageError(f"--particles: must be in {spec.min_value:g}..{spec.max_value:g} (the autopilot's "
+                             f"PF_PARTICLES), got {args.particles}")
+    if args.depth is not None and args.depth > LauvParams().max_depth_m:
+        raise UsageError(f"--depth: must be <= {LauvParams().max_depth_m:g} m (the LAUV rating), got {args.depth:g}")
+    if args.world is not None and (args.world_error_m or args.world_error_length_m is not None):
+        raise UsageError("--world is the simulated seafloor: no --world-error-m / --world-error-length-m with it")
+    if start_ll is not None:
+        start_en = tuple(float(v) for v in bathy.to_local(*start_ll))
+    ap_zenoh, sim_zenoh = zenoh
+    config = FlightConfig(
+        profile=profile, map_spec=args.map, seed=args.seed, particles=args.particles,
+        goal_en_m=goal_en, goal_latlon_deg=goal_ll, goal_depth_m=args.depth, planner=args.planner,
+        start_en_m=start_en, start_heading_deg=args.start_heading_deg, dt_s=args.dt,
+        world_error_m=args.world_error_m, world_error_length_m=args.world_error_length_m, world_spec=args.world,
+        speedup=args.speedup, time_limit_s=args.time_limit, work_dir=work_dir, progress=not args.no_progress,
+        mission_file=args.mission, extra_sim_args=tuple(sim_zenoh), extra_autopilot_args=tuple(ap_zenoh),
+    )
+    start_how = ("--start-lat/--start-lon" if start_ll is not None else "--start-east/--start-north"
+                 if start_en is not None else "lauv-sim's default: give --start-east/--start-north")
+    _check_on_map(bathy, "start", flight_start_en_m(config, bathy), start_how)
+    if args.mission is None and not args.interactive:
+        try:
+            goal = flight_goal_en_m(config, bathy)
+        except ValueError as exc:  # a map without a default goal
+            raise UsageError(str(exc)) from None
+        goal_how = ("--goal-lat/--goal-lon" if goal_ll is not None else "--goal-east/--goal-north"
+                    if goal_en is not None else "the map's default goal")
+        _check_on_map(bathy, "goal", goal, goal_how)
+    return config
+
+
+def _world(config: FlightConfig, bathy: BathymetryMap) -> BathymetryMap | None:
+    """The simulated seafloor (as lauv-sim builds it from the same arguments); UsageError if not."""
+    try:
+        return simulated_world(simulator_args(config, bathy), bathy)
+    except MapError as exc:  # before ValueError: a MapError is one
+        raise UsageError(f"--world: {exc}") from None
+    except ValueError as exc:
+        raise UsageError(f"--world-error-m/--world-error-length-m: {exc}") from None
+
+
+def _map_sigma_m(config: FlightConfig, bathy: BathymetryMap, world: BathymetryMap | None) -> float:
+    """How far the simulated seafloor is from the map (the CRLB's map error)."""
+    if world is None:
+        return 0.0
+    if config.world_spec is None:
+        return config.world_error_sigma_m()
+    rms = world_difference_m(world, bathy)["rms_m"]
+    return float(rms) if math.isfinite(rms) else 0.0
+
+
+# --- the report ---------------------------------------------------------------------------------
+def summarise(name: str, bathy: BathymetryMap, flight: FlightLog, result, *, seed: int, config: FlightConfig,
+              consistency_fraction: float, crlb_m: float) -> dict:
     goal = flight.goal_en_m
+    profile = config.profile
     closest = min((math.dist(tuple(p), goal) for p in result.truth_en_m), default=math.nan)
+    world = ({"file": config.world_spec} if config.world_spec is not None else
+             {"error_m": config.world_error_sigma_m(), "error_length_m": config.world_error_correlation_m(bathy)})
     row = {
         "scenario": name,
-        "map": map_name,
+        "map": bathy.name,
         "planner": flight.planner,
         "seeds": 1,
         "seed": seed,
@@ -90,20 +266,29 @@ def summarise(name: str, map_name: str, flight: FlightLog, result, *, seed: int,
         "final_error_m": result.final_error_m,
         "max_error_m": result.max_error_m,
         "path_length_m": result.path_length_m,
-        "reached_goal": float(closest <= goal_radius_m and not result.grounded),
+        "reached_goal": float(closest <= profile.goal_radius_m and not result.grounded),
         "grounded": float(result.grounded),
+        "consistency": consistency_fraction,
+        "crlb_rmse_m": crlb_m,
         "closest_to_goal_m": closest,
         "arrived_by": flight.arrived_by or "time limit",
         "duration_s": flight.flight_sim_s,
         "n_estimates": int(len(result.estimate_en_m)),
         "real_time_factor": flight.real_time_factor,
         "settings": {
-            "n_particles": particles,
-            "dt_s": dt_s,
+            "profile": profile.kind,
+            "n_particles": flight.particles,
+            "dt_s": config.sample_time_s,
+            "calibration_s": profile.calibration_s,
+            "cruise_speed_m_s": flight.cruise_speed_m_s,
             "goal_en_m": list(goal),
+            "goal_depth_m": config.goal_depth_m,
             "start_en_m": list(flight.start_en_m) if flight.start_en_m else None,
-            "goal_radius_m": goal_radius_m,
+            "goal_radius_m": profile.goal_radius_m,
             "acceptance_radius_m": flight.acceptance_radius_m,
+            "planned_length_m": flight.planned_length_m,
+            "time_limit_s": flight.time_limit_s,
+            "world": world,
         },
     }
     if flight.mission_file is not None:
@@ -118,30 +303,41 @@ def summarise(name: str, map_name: str, flight: FlightLog, result, *, seed: int,
     return row
 
 
-def interactive(args: argparse.Namespace) -> int:
+def not_reached_reason(row: dict, flight: FlightLog) -> str | None:
+    """Why the run does not count as reaching its goal (one line), or None if it does."""
+    if row["reached_goal"]:
+        return None
+    radius = row["settings"]["goal_radius_m"]
+    if row["grounded"]:
+        return ("goal not reached: the vehicle grounded (its true track went into the simulated seafloor, "
+                "over land or off the map)")
+    how = {"": f"at the {flight.time_limit_s:.0f} s time limit", "estimate": "where the estimate arrived",
+           "autopilot": "where the autopilot reported the goal reached"}.get(flight.arrived_by,
+                                                                              f"({flight.arrived_by})")
+    return (f"goal not reached: the truth came within {row['closest_to_goal_m']:.1f} m of the goal "
+            f"({radius:g} m needed), stopped {how}")
+
+
+# --- commands -----------------------------------------------------------------------------------
+def interactive(args: argparse.Namespace, config: FlightConfig, bathy: BathymetryMap) -> int:
     """Both processes up, links printed, until SIGINT/SIGTERM (or a child exits)."""
     import signal
 
     from sitl.processes import start_autopilot, start_sim
 
-    out: Path = args.out
-    work = temporary_work_dir(out, True)
-    key = args.map.strip().lower()
-    dt = args.dt if args.dt is not None else DEFAULT_DT_S.get(key, 0.1)
+    work = config.work_dir
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
-    try:
-        ap_zenoh, sim_zenoh = zenoh_child_args(args)
-    except TelemetryConfigError as exc:
-        print(f"lauv-sitl: {exc}", file=sys.stderr)
-        return 2
-    sim, sim_ready = start_sim(["--map", args.map, "--seed", str(args.seed), "--dt", f"{dt:g}",
-                                "--speedup", f"{args.speedup or 1.0:g}", *sim_zenoh], log_path=work / "lauv-sim.log")
+    # An operator's ground station flies by hand: pace at real time unless told otherwise.
+    sim_args = simulator_args(dataclasses.replace(config, speedup=args.speedup or 1.0), bathy)
+    sim, sim_ready = start_sim(sim_args, log_path=work / "lauv-sim.log")
     try:
         ap, ready = start_autopilot(
-            ["--sim", sim_ready.url, "--map", args.map, "--seed", str(args.seed), "--particles", str(args.particles),
+            ["--sim", sim_ready.url, "--map", args.map, "--seed", str(args.seed),
+             *(["--particles", str(args.particles)] if args.particles is not None else []),
+             *(["--vehicle-depth", repr(args.depth)] if args.depth is not None else []),
              "--state-dir", str(work / "state"), "--tlog", str(work / "autopilot.tlog"),
-             "--gcs", "udpin://127.0.0.1:0", "--gcs", "udpout://127.0.0.1:14550", *ap_zenoh],
+             "--gcs", "udpin://127.0.0.1:0", "--gcs", "udpout://127.0.0.1:14550", *config.extra_autopilot_args],
             log_path=work / "lauv-autopilot.log",
         )
     except BaseException:
@@ -149,7 +345,7 @@ def interactive(args: argparse.Namespace) -> int:
         raise
     print(f"simulator {sim_ready.url}; autopilot sysid {ready.sysid}, ground-station links {', '.join(ready.gcs_urls)}")
     print(f"e.g. mavproxy.py --master=udpout:127.0.0.1:{ready.udpin_port()}; logs in {work}; Ctrl-C to stop", flush=True)
-    if "--no-zenoh" not in ap_zenoh:
+    if "--no-zenoh" not in config.extra_autopilot_args:
         print("telemetry: lauv-monitor --zenoh-connect tcp/127.0.0.1:7447", flush=True)
     try:
         while not stop and sim.running and ap.running:
@@ -159,85 +355,42 @@ def interactive(args: argparse.Namespace) -> int:
     finally:
         ap.stop()
         sim.stop()
-    return 0
+    return EXIT_OK
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.interactive:
-        return interactive(args)
-    try:
-        bathy = load_map(args.map)
-    except (MapError, OSError) as exc:
-        print(f"lauv-sitl: --map: {exc}", file=sys.stderr)
-        return 2
-    key = args.map.strip().lower()
-    goal_en = None
-    if args.goal_east is not None or args.goal_north is not None:
-        if args.goal_east is None or args.goal_north is None:
-            print("lauv-sitl: give both --goal-east and --goal-north", file=sys.stderr)
-            return 2
-        goal_en = (args.goal_east, args.goal_north)
-    goal_ll = None
-    if args.goal_lat is not None or args.goal_lon is not None:
-        if args.goal_lat is None or args.goal_lon is None or goal_en is not None:
-            print("lauv-sitl: give both --goal-lat and --goal-lon (and no east/north)", file=sys.stderr)
-            return 2
-        goal_ll = (args.goal_lat, args.goal_lon)
-    if args.mission is not None and (goal_en is not None or goal_ll is not None):
-        print("lauv-sitl: give --mission or a goal, not both", file=sys.stderr)
-        return 2
-    if args.mission is not None and not args.mission.is_file():
-        print(f"lauv-sitl: --mission: {args.mission}: no such file", file=sys.stderr)
-        return 2
-    try:
-        ap_zenoh, sim_zenoh = zenoh_child_args(args)
-    except TelemetryConfigError as exc:
-        print(f"lauv-sitl: {exc}", file=sys.stderr)
-        return 2
+def _report(args: argparse.Namespace, config: FlightConfig, bathy: BathymetryMap, world: BathymetryMap | None,
+            flight: FlightLog, t0: float) -> int:
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    work = temporary_work_dir(out, args.keep_logs)
-    dt = args.dt if args.dt is not None else DEFAULT_DT_S.get(key, 0.1)
-    config = FlightConfig(
-        map_spec=args.map, seed=args.seed, particles=args.particles, goal_en_m=goal_en, goal_latlon_deg=goal_ll,
-        dt_s=dt, speedup=args.speedup, time_limit_s=args.time_limit, work_dir=work, progress=not args.no_progress,
-        mission_file=args.mission,
-        extra_sim_args=tuple(sim_zenoh),
-        extra_autopilot_args=tuple(ap_zenoh),
-    )
-    t0 = time.monotonic()
-    try:
-        flight = fly(config, bathy)
-        traj = read_trajectories(flight.tlog_path, bathy)
-    except (RuntimeError, TimeoutError, OSError, ValueError) as exc:
-        print(f"lauv-sitl: {exc}", file=sys.stderr)
-        if not args.keep_logs:
-            print(f"lauv-sitl: logs kept in {work}", file=sys.stderr)
-        return 1
-    result = evaluate(traj, bathy, start_s=flight.goal_time_s or 0.0, until_s=flight.arrival_time_s)
-    goal_radius = DEFAULT_GOAL_RADIUS_M.get(key, 3.0 * bathy.cell_m)
+    traj = read_trajectories(flight.tlog_path, bathy)
+    start_s, until_s = flight.goal_time_s or 0.0, flight.arrival_time_s
+    result = evaluate(traj, bathy, start_s=start_s, until_s=until_s, world=world)
     name = f"sitl-{bathy.name}" + ("-mission" if args.mission is not None else "")
-    row = summarise(name, bathy.name, flight, result, seed=args.seed, goal_radius_m=goal_radius, dt_s=dt,
-                    particles=args.particles)
+    row = summarise(
+        name, bathy, flight, result, seed=args.seed, config=config,
+        consistency_fraction=consistency(traj, start_s=start_s, until_s=until_s),
+        # The compass counts where the map's filter fuses it (survey maps), as in lauv-reproduce.
+        crlb_m=crlb_rmse_m(traj, bathy, map_sigma_m=_map_sigma_m(config, bathy, world), start_s=start_s,
+                           until_s=until_s, compass=config.profile.compass_sigma_deg > 0),
+    )
     write_results(out, [row])
     from autopilot.reproduce import markdown_table
 
     (out / "results.md").write_text(
         "# SITL run (lauv-sim + lauv-autopilot over MAVLink)\n\n" + markdown_table([row])
-        + f"\n\nReal-time factor {row['real_time_factor']:.1f}x (simulated / wall seconds of flight).\n"
+        + f"\n\nReal-time factor {row['real_time_factor']:.1f}x (simulated / wall seconds of flight); "
+        + f"consistency {row['consistency']:.2f} (estimates inside their 95 % ellipse); "
+        + f"CRLB rmse {row['crlb_rmse_m']:.2f} m.\n"
     )
     if not args.no_figures:
         from autopilot import report
 
         report.plot_run(bathy, _Route(route_array(flight), flight.planner or "?"), result,
                         out / f"run_{name}.png", f"{name} (SITL, seed {args.seed})")
-    if not args.keep_logs:
-        shutil.rmtree(work, ignore_errors=True)
     print(
-        f"{name}: {row['planner']} route, {row['arrived_by']}; rmse {row['rmse_m']:.2f} m, "
-        f"final error {row['final_error_m']:.2f} m, max {row['max_error_m']:.2f} m, "
-        f"path {row['path_length_m']:.1f} m, reached goal: {'yes' if row['reached_goal'] else 'no'} "
-        f"(closest {row['closest_to_goal_m']:.2f} m)"
+        f"{name}: {row['planner']} route, {row['arrived_by']}; rmse {row['rmse_m']:.2f} m "
+        f"(CRLB {row['crlb_rmse_m']:.2f} m), final error {row['final_error_m']:.2f} m, max {row['max_error_m']:.2f} m, "
+        f"consistency {row['consistency']:.2f}, path {row['path_length_m']:.1f} m, "
+        f"reached goal: {'yes' if row['reached_goal'] else 'no'} (closest {row['closest_to_goal_m']:.2f} m)"
     )
     if flight.mission_file is not None:
         print(f"mission {flight.mission_file}: {len(flight.items_reached)}/{flight.mission_items} items reached "
@@ -247,7 +400,55 @@ def run(args: argparse.Namespace) -> int:
         f"{flight.flight_sim_s:.1f} s simulated in {flight.flight_wall_s:.2f} s wall: "
         f"real-time factor {flight.real_time_factor:.1f}x; total {time.monotonic() - t0:.1f} s; results in {out}"
     )
-    return 0
+    reason = not_reached_reason(row, flight)
+    if reason is not None:
+        print(f"lauv-sitl: {reason}", file=sys.stderr)
+        return EXIT_NOT_REACHED
+    return EXIT_OK
+
+
+def run(args: argparse.Namespace) -> int:
+    """Validate, fly, report; the exit status (module docstring)."""
+    try:
+        bathy = load_map(args.map)
+    except (MapError, OSError) as exc:
+        print(f"lauv-sitl: error: --map: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        zenoh = zenoh_child_args(args)
+    except TelemetryConfigError as exc:
+        print(f"lauv-sitl: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        config = config_from_args(args, bathy, work_dir=Path("."), zenoh=zenoh)
+        world = None if args.interactive else _world(config, bathy)
+    except UsageError as exc:
+        print(f"lauv-sitl: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    out: Path = args.out
+    keep = args.keep_logs or args.interactive
+    if not args.interactive:
+        out.mkdir(parents=True, exist_ok=True)
+    work = temporary_work_dir(out, keep)
+    config = dataclasses.replace(config, work_dir=work)
+    t0 = time.monotonic()
+    try:
+        if args.interactive:
+            return interactive(args, config, bathy)
+        flight = fly(config, bathy)
+        return _report(args, config, bathy, world, flight, t0)
+    except GoalRefusedError as exc:
+        print(f"lauv-sitl: {exc}", file=sys.stderr)
+        return EXIT_NOT_REACHED
+    except (RuntimeError, TimeoutError, OSError, ValueError) as exc:
+        print(f"lauv-sitl: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    finally:
+        if keep:
+            if not args.interactive:
+                print(f"logs in {work}", file=sys.stderr)
+        else:
+            shutil.rmtree(work, ignore_errors=True)
 
 
 def cli(argv: Sequence[str] | None = None) -> None:

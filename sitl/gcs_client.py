@@ -2,8 +2,10 @@
 
 It talks to the autopilot's ``udpin`` port from an OS-chosen loopback port, sends a GCS
 HEARTBEAT every second while it is polling, keeps the latest message of every type and every
-STATUSTEXT, and offers the request/response patterns a GCS uses (command -> COMMAND_ACK,
-PARAM_* -> PARAM_VALUE, mission upload / download through the protocol's own
+STATUSTEXT as a whole text (long ones arrive in 50-character chunks, put back together by
+:class:`mission.statustext.StatustextAssembler`, the same one ``lauv-mission`` uses), and
+offers the request/response patterns a GCS uses (command -> COMMAND_ACK, PARAM_* -> PARAM_VALUE,
+mission upload / download through the protocol's own
 :class:`mission.mission_protocol.GcsMissionClient`). Every wait has a timeout; nothing here
 loops unbounded.
 """
@@ -20,6 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mission.mission_items import MissionPlan
 from mission.mission_protocol import GcsMissionClient, OperationResult, Step
+from mission.statustext import StatustextAssembler
 from sim_vehicle import hil_codec
 
 Message = mavlink.MAVLink_message
@@ -52,7 +55,9 @@ class GcsClient:
         self.send_heartbeats = True
         self.last_heartbeat_s = -math.inf
         self.latest: dict[str, Message] = {}
+        # Whole texts (severity, text), in the order they completed; see _receive_once.
         self.texts: list[tuple[int, str]] = []
+        self._assembler = StatustextAssembler()
         self.received: deque[Message] = deque(maxlen=20000)
         self.on_message: Callable[[Message], None] | None = None
 
@@ -87,16 +92,21 @@ class GcsClient:
         try:
             data, _ = self.sock.recvfrom(65535)
         except (socket.timeout, BlockingIOError):
+            self._keep_texts(self._assembler.poll(time.monotonic()))  # a text whose end was lost
             return []
         msgs = hil_codec.parse_datagram(self._parser, data).messages
         for msg in msgs:
             self.latest[msg.get_type()] = msg
             self.received.append(msg)
             if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
-                self.texts.append((msg.severity, msg.text))
+                self._keep_texts(self._assembler.add_message(msg, now_s=time.monotonic()))
             if self.on_message is not None:
                 self.on_message(msg)
+        self._keep_texts(self._assembler.poll(time.monotonic()))
         return msgs
+
+    def _keep_texts(self, texts) -> None:
+        self.texts.extend((t.severity, t.text) for t in texts)
 
     def poll(self, duration_s: float) -> None:
         """Receive (and keep heartbeating) for ``duration_s``."""
@@ -122,14 +132,21 @@ class GcsClient:
 
         return self.wait_for(match, timeout_s)
 
-    def wait_text(self, fragment: str, timeout_s: float, *, since: int = 0) -> str:
-        """A STATUSTEXT containing ``fragment``: among those received from index ``since`` on
-        (already received ones count), else the next one to arrive."""
-        for _, text in self.texts[since:]:
-            if fragment in text:
-                return text
-        msg = self.wait_for(lambda m: m.get_type() == "STATUSTEXT" and fragment in m.text, timeout_s)
-        return msg.text
+    def wait_text(self, fragment: str | Callable[[str], bool], timeout_s: float, *, since: int = 0) -> str:
+        """A whole STATUSTEXT containing ``fragment`` (or matching it, a predicate): among the
+        texts from index ``since`` on (already received ones count), else the next to complete."""
+        match = fragment if callable(fragment) else (lambda text: fragment in text)
+        deadline = time.monotonic() + timeout_s
+        checked = since
+        while True:
+            for _, text in self.texts[checked:]:
+                if match(text):
+                    return text
+            checked = max(checked, len(self.texts))
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise GcsTimeout(f"no STATUSTEXT matching {fragment!r} within {timeout_s:g} s")
+            self._receive_once(min(remaining, 0.2))
 
     # --- requests -------------------------------------------------------------------------------
     def command_long(self, command: int, *params: float, timeout_s: float = 2.0, retries: int = 3) -> Message:

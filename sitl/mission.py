@@ -2,16 +2,23 @@
 
 Sequence (every wait bounded in wall time, readiness by handshake only):
 
-1. ``lauv-sim`` on an OS-chosen loopback port (its READY line gives the URL);
+1. ``lauv-sim`` on an OS-chosen loopback port (its READY line gives the URL), with the map's
+   flight profile (:func:`mission.flight_profile.profile_for`: sample time, sonar range, the
+   world's error field) and the start pose;
 2. ``lauv-autopilot --sim <url> --gcs udpin://127.0.0.1:0`` (its READY line gives the GCS port);
-3. connect as a ground station; ask for GLOBAL_POSITION_INT and POSITION_TARGET_GLOBAL_INT at
-   100 Hz wall (streams are wall-clock paced, and a lockstep simulation runs tens of times faster
-   than real time, so the default 4 Hz would give a sample every few simulated seconds);
+3. connect as a ground station; ask for GLOBAL_POSITION_INT, POSITION_TARGET_GLOBAL_INT and
+   LOCAL_POSITION_NED_COV at 100 Hz wall (streams are wall-clock paced, and a lockstep simulation
+   runs tens of times faster than real time, so the default 4 Hz would give a sample every few
+   simulated seconds); set GUID_SPEED to the profile's cruise speed and PLN_AWARE if a planner
+   was asked for;
 4. arm, retrying while the autopilot answers TEMPORARILY_REJECTED (it refuses until the surface
-   fix has settled and the filter is localised); GUIDED; send the goal;
+   fix has settled and the filter is localised: the retries cover the profile's calibration
+   time); GUIDED; send the goal (SET_POSITION_TARGET_LOCAL_NED, with the goal's depth if one
+   was given, else NAV_DEPTH);
 5. follow the estimate (GLOBAL_POSITION_INT) until it is within the acceptance radius of the
    goal (GUID_ACC_RAD, read from the autopilot), the autopilot reports the goal reached, or the
-   simulation-time limit passes;
+   simulation-time limit passes (the profile's time_budget_factor x the planned route's length /
+   cruise speed + 120 s);
 6. stop both processes (SIGTERM to each process group; SIGKILL if needed) and evaluate from the
    autopilot's tlog: the truth (HIL_STATE_QUATERNION as received) against the estimate it sent.
 
@@ -19,15 +26,20 @@ With a mission file (``lauv-sitl --mission FILE``), steps 4-5 are instead: uploa
 the mission protocol's own ground-station machine (what ``lauv-mission upload`` uses), arm
 (retried while TEMPORARILY_REJECTED), MAV_CMD_MISSION_START, then a progress bar on the items
 (MISSION_ITEM_REACHED) until MISSION_CURRENT says COMPLETE, the mission pauses (a leg that
-cannot be planned), or the simulation-time limit (3 x the mission's path / speed + 120 s, plus
-its hold / loiter times and 120 s per surfacing). The "goal" of the report is the mission's last
-position.
+cannot be planned), or the simulation-time limit (time_budget_factor x the mission's path /
+speed + 120 s, plus its hold / loiter times and 120 s per surfacing). The "goal" of the report
+is the mission's last position.
+
+:func:`simulator_args` is the one place the simulator's command line is made: the flight uses
+it, and so does :func:`simulated_world`, which rebuilds the seafloor the simulator flew (with
+lauv-sim's own parser and world builder, so the same seed gives the same world) for the report.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import re
 import shutil
 import tempfile
 import time
@@ -39,6 +51,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mission import builtin_maps
 from mission.bathymetry import BathymetryMap
+from mission.flight_profile import FlightProfile
 from mission.mission_files import read_mission_file
 from mission.mission_items import (
     ChangeSpeed,
@@ -50,51 +63,104 @@ from mission.mission_items import (
     Surface,
     Waypoint,
 )
+from sim_vehicle import __main__ as sim_cli  # lauv-sim's own defaults, parser and world builder
 from sitl.gcs_client import GcsClient, GcsTimeout
 from sitl.processes import ChildProcess, start_autopilot, start_sim
 
 log = logging.getLogger(__name__)
 
 GUIDED = 4
-# Sample time per built-in map: what lauv-reproduce validated the filter with.
-DEFAULT_DT_S = {"toy": 0.02, "salish-sea": 1.0}
 DEFAULT_GOALS_EN_M = {"toy": builtin_maps.TOY_GOAL_EN_M, "salish-sea": builtin_maps.SALISH_GOAL_EN_M}
-# The truth must come this close to the goal for the run to count as reached (as lauv-reproduce).
-DEFAULT_GOAL_RADIUS_M = {"toy": 3.0, "salish-sea": 1000.0}
-# Per-map settings sent as parameters / simulator options (lauv-reproduce's scenario values).
-MAP_PARAMS = {"salish-sea": {"GUID_SPEED": 1.5}}
-MAP_SIM_ARGS = {"salish-sea": ["--sonar-max-range", "2000"]}
+PLANNERS = {"shortest": 0, "localization-aware": 1}  # PLN_AWARE
 FAST_STREAM_US = 10_000
+PREARM_STREAM_US = 100_000  # SYS_STATUS, for its PREARM_CHECK bit (arm_when_ready)
+# Wall seconds allowed for arming beyond the calibration itself (process start-up, the first
+# fixes, localising); and simulation seconds added to every flight-time budget (the dive, turns).
+ARM_MARGIN_S = 60.0
+TIME_LIMIT_MARGIN_S = 120.0
+ARM_RETRY_S = 1.0  # wall, between arming attempts while the pre-arm check does not pass
+_ACCEPTED_RE = re.compile(r"^Goal accepted: (?P<length>[0-9.]+) m ")
+
+
+class GoalRefusedError(RuntimeError):
+    """The autopilot refused the goal (its STATUSTEXT, whole, is the message)."""
 
 
 @dataclass(frozen=True, kw_only=True)
 class FlightConfig:
+    """One flight; ``None`` fields take the map's flight profile or the programs' defaults."""
+
+    profile: FlightProfile  # mission.flight_profile.profile_for(the map)
     map_spec: str = "toy"
     seed: int = 0
-    particles: int = 200
+    particles: int | None = None  # None: the autopilot's PF_PARTICLES default
     goal_en_m: tuple[float, float] | None = None  # None: the map's default goal
     goal_latlon_deg: tuple[float, float] | None = None
-    dt_s: float | None = None  # None: the map's default
+    goal_depth_m: float | None = None  # None: the autopilot's NAV_DEPTH
+    planner: str | None = None  # a PLANNERS key; None: the autopilot's PLN_AWARE
+    start_en_m: tuple[float, float] | None = None  # None: lauv-sim's default start
+    start_heading_deg: float | None = None  # None: towards the goal (goal flights), else lauv-sim's
+    dt_s: float | None = None  # None: profile.dt_s
+    world_error_m: float | None = None  # None: profile.world_error_m
+    world_error_length_m: float | None = None  # None: profile.world_error_length_cells map cells
+    world_spec: str | None = None  # lauv-sim --world: a grid that is the seafloor instead
     speedup: float = 0.0  # simulator pace cap (0 = as fast as possible)
-    time_limit_s: float | None = None  # simulation seconds of flight; None: from the distance
-    goal_radius_m: float | None = None
+    time_limit_s: float | None = None  # simulation seconds of flight; None: from the planned route
     work_dir: Path
     ready_timeout_s: float = 60.0
-    arm_timeout_s: float = 120.0  # wall
+    arm_margin_s: float = ARM_MARGIN_S  # wall, on top of the calibration (see arm_timeout_s)
     extra_sim_args: tuple[str, ...] = ()
     extra_autopilot_args: tuple[str, ...] = ()
     progress: bool = True
     mission_file: Path | None = None  # fly this mission (.plan / QGC WPL) instead of a goal
 
     def __post_init__(self) -> None:
+        if not isinstance(self.profile, FlightProfile):
+            raise ValueError(f"profile must be a FlightProfile, got {type(self.profile).__name__}")
         if self.goal_en_m is not None and self.goal_latlon_deg is not None:
             raise ValueError("give the goal as east/north or as lat/lon, not both")
         if self.mission_file is not None and (self.goal_en_m is not None or self.goal_latlon_deg is not None):
             raise ValueError("give a mission or a goal, not both")
-        if self.dt_s is not None and not (math.isfinite(self.dt_s) and self.dt_s > 0):
-            raise ValueError(f"dt_s must be > 0, got {self.dt_s}")
-        if not (math.isfinite(self.speedup) and self.speedup >= 0):
-            raise ValueError(f"speedup must be >= 0, got {self.speedup}")
+        for name in ("dt_s", "time_limit_s", "world_error_length_m"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be > 0, got {value}")
+        for name in ("speedup", "world_error_m", "goal_depth_m"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if self.planner is not None and self.planner not in PLANNERS:
+            raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {self.planner!r}")
+        if self.particles is not None and self.particles < 1:
+            raise ValueError(f"particles must be >= 1, got {self.particles}")
+        if self.world_spec is not None and (self.world_error_m or self.world_error_length_m is not None):
+            raise ValueError("world_spec is the world: no world_error_m / world_error_length_m with it")
+
+    @property
+    def sample_time_s(self) -> float:
+        return self.dt_s if self.dt_s is not None else self.profile.dt_s
+
+    def world_error_sigma_m(self) -> float:
+        """The simulated seafloor's error field sigma (0 with a --world grid)."""
+        if self.world_spec is not None:
+            return 0.0
+        return self.profile.world_error_m if self.world_error_m is None else float(self.world_error_m)
+
+    def world_error_correlation_m(self, bathy: BathymetryMap) -> float:
+        if self.world_error_length_m is not None:
+            return float(self.world_error_length_m)
+        return self.profile.world_error_length_m(bathy)
+
+    def wall_bound_s(self, sim_s: float) -> float:
+        """Wall seconds that ``sim_s`` of simulation may take at most: at no less than real time
+        (lockstep runs are faster, unless --speedup caps them below 1)."""
+        pace = self.speedup if 0 < self.speedup < 1 else 1.0
+        return sim_s / pace
+
+    def arm_timeout_s(self) -> float:
+        """Wall seconds the arming retries may take: the profile's calibration (simulation time
+        at rest before the autopilot's surface fix counts as complete) plus a margin."""
+        return self.wall_bound_s(self.profile.calibration_s) + self.arm_margin_s
 
 
 @dataclass
@@ -108,6 +174,11 @@ class FlightLog:
     arrived_by: str = ""  # "estimate", "autopilot" (Goal reached) or "" (time limit)
     acceptance_radius_m: float = math.nan
     planner: str = ""
+    planned_length_m: float = math.nan  # of the route the autopilot planned (goal flights)
+    cruise_speed_m_s: float = math.nan  # GUID_SPEED as the autopilot holds it
+    particles: int = 0  # PF_PARTICLES as the autopilot holds it
+    time_limit_s: float = math.nan  # the simulation-time budget of the flight
+    sim_args: tuple[str, ...] = ()
     route_waypoints_en_m: list[tuple[float, float]] = field(default_factory=list)
     flight_sim_s: float = 0.0
     flight_wall_s: float = 0.0
@@ -174,49 +245,118 @@ def _mission_speed(plan: MissionPlan, default: float) -> float:
     return min(speeds)
 
 
+def flight_goal_en_m(config: FlightConfig, bathy: BathymetryMap) -> tuple[float, float] | None:
+    """The goal of a goal flight in map metres (the map's default if none was given); None for
+    a mission. ValueError for a map without a default goal."""
+    if config.mission_file is not None:
+        return None
+    if config.goal_latlon_deg is not None:
+        return _en(bathy, *config.goal_latlon_deg)
+    if config.goal_en_m is not None:
+        return (float(config.goal_en_m[0]), float(config.goal_en_m[1]))
+    return default_goal_en_m(config.map_spec)
+
+
+def flight_start_en_m(config: FlightConfig, bathy: BathymetryMap) -> tuple[float, float]:
+    """Where the simulator starts the vehicle: the given start, else lauv-sim's own default."""
+    if config.start_en_m is not None:
+        return (float(config.start_en_m[0]), float(config.start_en_m[1]))
+    return sim_cli.default_start_en_m(bathy, config.map_spec)
+
+
+def flight_heading_deg(config: FlightConfig, bathy: BathymetryMap) -> float | None:
+    """The start heading (from north, clockwise): the given one; on a goal flight, towards the
+    goal (the vehicle then dives straight into its route instead of turning on the spot first);
+    else None (lauv-sim's default)."""
+    if config.start_heading_deg is not None:
+        return float(config.start_heading_deg)
+    try:
+        goal = flight_goal_en_m(config, bathy)
+    except ValueError:  # no goal to face (lauv-sitl --interactive on a map without a default one)
+        return None
+    if goal is None:
+        return None
+    start = flight_start_en_m(config, bathy)
+    d_east, d_north = goal[0] - start[0], goal[1] - start[1]
+    if math.hypot(d_east, d_north) < 1e-9:
+        return None
+    return math.degrees(math.atan2(d_east, d_north)) % 360.0
+
+
+def simulator_args(config: FlightConfig, bathy: BathymetryMap) -> list[str]:
+    """lauv-sim's command line for this flight (the one implementation: the flight and
+    :func:`simulated_world` both use it)."""
+    profile = config.profile
+    args = ["--map", config.map_spec, "--seed", str(config.seed), "--dt", repr(config.sample_time_s),
+            "--speedup", repr(float(config.speedup)), "--sonar-max-range", repr(float(profile.sonar_max_range_m))]
+    if config.start_en_m is not None:
+        args += ["--start-east", repr(float(config.start_en_m[0])), "--start-north", repr(float(config.start_en_m[1]))]
+    heading = flight_heading_deg(config, bathy)
+    if heading is not None:
+        args += ["--start-heading-deg", repr(heading)]
+    if config.world_spec is not None:
+        args += ["--world", config.world_spec]
+    elif config.world_error_sigma_m() > 0:
+        args += ["--world-error-m", repr(config.world_error_sigma_m()),
+                 "--world-error-length-m", repr(config.world_error_correlation_m(bathy))]
+    return [*args, *config.extra_sim_args]
+
+
+def autopilot_args(config: FlightConfig, sim_url: str, *, tlog_path: Path) -> list[str]:
+    """lauv-autopilot's command line: the map, never the world; PF_PARTICLES only when asked
+    for (the autopilot's default is its map's profile's)."""
+    return [
+        "--sim", sim_url, "--gcs", "udpin://127.0.0.1:0", "--map", config.map_spec,
+        "--seed", str(config.seed), "--state-dir", str(config.work_dir / "state"), "--tlog", str(tlog_path),
+        *(["--particles", str(config.particles)] if config.particles is not None else []),
+        *config.extra_autopilot_args,
+    ]
+
+
+def simulated_world(sim_args: list[str] | tuple[str, ...], bathy: BathymetryMap) -> BathymetryMap | None:
+    """The seafloor lauv-sim flies with these arguments (None: the map itself).
+
+    The simulator logs nothing about its world, so it is rebuilt here by lauv-sim's own parser
+    and :func:`sim_vehicle.__main__.build_world` (the seed's world stream included): the same
+    arguments give the same world. Raises MapError for a ``--world`` grid that cannot be used,
+    ValueError for an error field that cannot be made on this map.
+    """
+    return sim_cli.build_world(sim_cli.parse_config(list(sim_args)), bathy)
+
+
 def fly(config: FlightConfig, bathy: BathymetryMap) -> FlightLog:
     """Run the flight of the module docstring; the processes are always torn down."""
-    key = config.map_spec.strip().lower()
     plan = None
     if config.mission_file is not None:
         plan = read_mission_file(config.mission_file).plan  # MissionFileError (a ValueError) names the line
         if len(plan) == 0:
             raise ValueError(f"{config.mission_file}: the mission has no items")
-        start = builtin_maps.TOY_START_EN_M if key == "toy" else (0.0, 0.0)
-        goal = mission_outline(plan, bathy, start)[0]
-    elif config.goal_latlon_deg is not None:
-        goal = _en(bathy, *config.goal_latlon_deg)
+        goal = mission_outline(plan, bathy, flight_start_en_m(config, bathy))[0]
     else:
-        goal = config.goal_en_m or default_goal_en_m(config.map_spec)
-    dt = config.dt_s if config.dt_s is not None else DEFAULT_DT_S.get(key, 0.1)
+        goal = flight_goal_en_m(config, bathy)
     work = config.work_dir
     work.mkdir(parents=True, exist_ok=True)
     flight = FlightLog(goal_en_m=(float(goal[0]), float(goal[1])))
     flight.tlog_path = work / "autopilot.tlog"
     flight.sim_log = work / "lauv-sim.log"
     flight.autopilot_log = work / "lauv-autopilot.log"
-    sim_args = ["--map", config.map_spec, "--seed", str(config.seed), "--dt", f"{dt:g}",
-                "--speedup", f"{config.speedup:g}", *MAP_SIM_ARGS.get(key, []), *config.extra_sim_args]
+    flight.sim_args = tuple(simulator_args(config, bathy))
     children: list[ChildProcess] = []
     try:
-        sim, sim_ready = start_sim(sim_args, log_path=flight.sim_log, ready_timeout_s=config.ready_timeout_s)
+        sim, sim_ready = start_sim(flight.sim_args, log_path=flight.sim_log, ready_timeout_s=config.ready_timeout_s)
         children.append(sim)
         log.info("simulator ready at %s", sim_ready.url)
-        ap_args = [
-            "--sim", sim_ready.url, "--gcs", "udpin://127.0.0.1:0", "--map", config.map_spec,
-            "--seed", str(config.seed), "--particles", str(config.particles),
-            "--state-dir", str(work / "state"), "--tlog", str(flight.tlog_path), *config.extra_autopilot_args,
-        ]
-        ap, ap_ready = start_autopilot(ap_args, log_path=flight.autopilot_log, ready_timeout_s=config.ready_timeout_s)
+        ap, ap_ready = start_autopilot(autopilot_args(config, sim_ready.url, tlog_path=flight.tlog_path),
+                                       log_path=flight.autopilot_log, ready_timeout_s=config.ready_timeout_s)
         children.append(ap)
         log.info("autopilot ready: %s", ", ".join(ap_ready.gcs_urls))
         with GcsClient(ap_ready.udpin_port(), target_system=ap_ready.sysid) as gcs:
             try:
                 if plan is not None:
                     flight.mission_file = config.mission_file
-                    _fly_mission(gcs, config, bathy, flight, key, plan)
+                    _fly_mission(gcs, config, bathy, flight, plan)
                 else:
-                    _fly_goal(gcs, config, bathy, flight, key)
+                    _fly_goal(gcs, config, bathy, flight)
             finally:
                 flight.texts = list(gcs.texts)
     finally:
@@ -225,56 +365,108 @@ def fly(config: FlightConfig, bathy: BathymetryMap) -> FlightLog:
     return flight
 
 
-def _prepare(gcs: GcsClient, flight: FlightLog, key: str) -> None:
+def _set_param(gcs: GcsClient, name: str, value: float) -> float:
+    """PARAM_SET and its echo; RuntimeError (with the autopilot's reason) if it kept another value."""
+    n_texts = len(gcs.texts)
+    echo = gcs.param_set(name, value)
+    if not math.isclose(echo.param_value, value, rel_tol=1e-6, abs_tol=1e-6):
+        reason = [t for _, t in gcs.texts[n_texts:]]
+        raise RuntimeError(f"the autopilot refused {name} = {value:g} (kept {echo.param_value:g})"
+                           + (f": {reason[-1]}" if reason else ""))
+    log.info("parameter %s = %g", name, echo.param_value)
+    return float(echo.param_value)
+
+
+def _prepare(gcs: GcsClient, config: FlightConfig, flight: FlightLog) -> None:
     gcs.wait_heartbeat(10.0)
-    for msg_id in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT):
-        gcs.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, FAST_STREAM_US)
-    for name, value in MAP_PARAMS.get(key, {}).items():
-        echo = gcs.param_set(name, value)
-        log.info("parameter %s = %g", name, echo.param_value)
+    streams = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: FAST_STREAM_US,
+               mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: FAST_STREAM_US,
+               mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED_COV: FAST_STREAM_US,
+               mavlink.MAVLINK_MSG_ID_SYS_STATUS: PREARM_STREAM_US}
+    for msg_id, interval_us in streams.items():
+        # An autopilot without the stream answers with a refusal: the report then has no
+        # consistency (sitl.evaluation says so), the flight goes on.
+        ack = gcs.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
+        if ack.result != mavlink.MAV_RESULT_ACCEPTED:
+            log.warning("the autopilot refused stream %s (result %d)", mavlink.mavlink_map[msg_id].msgname, ack.result)
+    flight.cruise_speed_m_s = _set_param(gcs, "GUID_SPEED", config.profile.cruise_speed_m_s)
+    if config.planner is not None:
+        _set_param(gcs, "PLN_AWARE", PLANNERS[config.planner])
     flight.acceptance_radius_m = float(gcs.param_read("GUID_ACC_RAD").param_value)
+    flight.particles = int(gcs.param_read("PF_PARTICLES").param_value)
 
 
-def arm_when_ready(gcs: GcsClient, timeout_s: float) -> None:
-    """Arm, retrying while the autopilot answers TEMPORARILY_REJECTED (surface fix settling)."""
+def _prearm_ok(msg) -> bool:
+    return (msg.get_type() == "SYS_STATUS"
+            and bool(msg.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK))
+
+
+def arm_when_ready(gcs: GcsClient, timeout_s: float, *, retry_s: float = ARM_RETRY_S) -> None:
+    """Arm once the autopilot's pre-arm check passes (surface fix settled, IMU calibrated at
+    rest, filter localised: SYS_STATUS's PREARM_CHECK bit, streamed fast by _prepare), retrying
+    while it answers TEMPORARILY_REJECTED; ``timeout_s`` of wall time.
+
+    Every refusal costs a STATUSTEXT from the autopilot's rate-limited budget (5/s, burst 20), so
+    the attempts are paced by the pre-arm bit and ``retry_s``: a tight loop through a 2-minute
+    calibration would use it up and the autopilot would drop the "Goal accepted" that follows.
+    """
     deadline = time.monotonic() + timeout_s
     while True:
+        tried_s = time.monotonic()
         ack = gcs.arm()
         if ack.result == mavlink.MAV_RESULT_ACCEPTED:
             return
         if ack.result != mavlink.MAV_RESULT_TEMPORARILY_REJECTED or time.monotonic() > deadline:
-            raise RuntimeError(f"arming refused (result {ack.result}): {gcs.texts[-1:] or ''}")
-        gcs.poll(0.1)
+            gcs.poll(0.3)  # the STATUSTEXT that says why may trail the ACK
+            why = [t for _, t in gcs.texts if t.startswith("Arming refused")][-1:]
+            raise RuntimeError(f"arming refused (result {ack.result}"
+                               + (f", still after {timeout_s:.0f} s" if ack.result
+                                  == mavlink.MAV_RESULT_TEMPORARILY_REJECTED else "")
+                               + (f"): {why[0]}" if why else ")"))
+        try:
+            gcs.wait_for(_prearm_ok, max(min(retry_s, deadline - time.monotonic()), 0.05))
+        except GcsTimeout:
+            pass
+        # Never faster than 4 attempts a second, even if the bit flickers.
+        if (spare := tried_s + 0.25 - time.monotonic()) > 0:
+            gcs.poll(spare)
 
 
-def _fly_goal(gcs: GcsClient, config: FlightConfig, bathy: BathymetryMap, flight: FlightLog, key: str) -> None:
-    _prepare(gcs, flight, key)
-    arm_when_ready(gcs, config.arm_timeout_s)
+def _send_goal(gcs: GcsClient, config: FlightConfig, flight: FlightLog) -> str:
+    """The goal, resent until the autopilot answers; its whole answer ("Goal accepted: ...")."""
+    n_texts = len(gcs.texts)
+    for _ in range(5):  # a setpoint has no ACK: resend until the autopilot says something
+        gcs.goal_local_ned(flight.goal_en_m[1], flight.goal_en_m[0], config.goal_depth_m)
+        try:
+            # Whole texts: a refusal's reason can be longer than one 50-character chunk.
+            return gcs.wait_text(lambda t: t.startswith("Goal "), 2.0, since=n_texts)
+        except GcsTimeout:
+            continue
+    raise RuntimeError(f"goal ({flight.goal_en_m[0]:.1f}, {flight.goal_en_m[1]:.1f}): no answer from the autopilot")
+
+
+def _fly_goal(gcs: GcsClient, config: FlightConfig, bathy: BathymetryMap, flight: FlightLog) -> None:
+    _prepare(gcs, config, flight)
+    arm_when_ready(gcs, config.arm_timeout_s())
     ack = gcs.set_mode(GUIDED)
     if ack.result != mavlink.MAV_RESULT_ACCEPTED:
         raise RuntimeError(f"GUIDED refused (result {ack.result})")
     start = gcs.wait_for("GLOBAL_POSITION_INT", 5.0)
     flight.start_en_m = _en(bathy, start.lat / 1e7, start.lon / 1e7)
-    n_texts = len(gcs.texts)
-    accepted = None
-    for _ in range(5):  # a setpoint has no ACK: resend until the autopilot says something
-        gcs.goal_local_ned(flight.goal_en_m[1], flight.goal_en_m[0])
-        try:
-            gcs.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("Goal "), 1.0)
-        except GcsTimeout:
-            continue
-        news = [t for _, t in gcs.texts[n_texts:] if t.startswith("Goal ")]
-        accepted = news[-1]
-        break
-    if accepted is None or not accepted.startswith("Goal accepted"):
-        raise RuntimeError(f"goal {flight.goal_en_m} not accepted: {accepted}")
-    flight.planner = "localization-aware" if "localization-aware" in accepted else "shortest"
+    answer = _send_goal(gcs, config, flight)
+    if not answer.startswith("Goal accepted"):
+        raise GoalRefusedError(
+            f"goal ({flight.goal_en_m[0]:.1f}, {flight.goal_en_m[1]:.1f}) refused by the autopilot: {answer}")
+    flight.planner = "localization-aware" if "localization-aware" in answer else "shortest"
     first = gcs.wait_for("GLOBAL_POSITION_INT", 5.0)
     flight.goal_time_s = first.time_boot_ms / 1e3
     distance0 = math.dist(_en(bathy, first.lat / 1e7, first.lon / 1e7), flight.goal_en_m)
-    speed = 1.5 if key == "salish-sea" else 1.0
-    limit_s = config.time_limit_s or (3.0 * distance0 / speed + 120.0)
-    _follow(gcs, config, bathy, flight, distance0, limit_s, wall_start_s=time.monotonic())
+    m = _ACCEPTED_RE.match(answer)
+    flight.planned_length_m = float(m["length"]) if m else distance0
+    speed = flight.cruise_speed_m_s if flight.cruise_speed_m_s > 0 else config.profile.cruise_speed_m_s
+    flight.time_limit_s = config.time_limit_s or (
+        config.profile.time_budget_factor * max(flight.planned_length_m, distance0) / speed + TIME_LIMIT_MARGIN_S)
+    _follow(gcs, config, bathy, flight, distance0, flight.time_limit_s, wall_start_s=time.monotonic())
 
 
 def _follow(
@@ -294,7 +486,7 @@ def _follow(
 
     gcs.on_message = on_message
     # Wall-clock guard: the limit in simulation time, at no less than real time, plus margin.
-    wall_limit_s = limit_s / max(config.speedup, 1.0) + 60.0 if config.speedup else limit_s + 60.0
+    wall_limit_s = config.wall_bound_s(limit_s) + 60.0
     n_texts = len(gcs.texts)
     bar = tqdm(total=round(distance0, 1), desc="distance to goal", unit="m", disable=not config.progress,
                mininterval=0.25, bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} m [{elapsed}{postfix}]")
@@ -333,11 +525,11 @@ def _follow(
         flight.route_waypoints_en_m.append(flight.goal_en_m)
 
 
-def _fly_mission(gcs: GcsClient, config: FlightConfig, bathy: BathymetryMap, flight: FlightLog, key: str,
+def _fly_mission(gcs: GcsClient, config: FlightConfig, bathy: BathymetryMap, flight: FlightLog,
                  plan: MissionPlan) -> None:
     from tqdm import tqdm
 
-    _prepare(gcs, flight, key)
+    _prepare(gcs, config, flight)
     result = gcs.upload_mission(plan, timeout_s=30.0 + 0.5 * len(plan))
     if not result.ok:
         raise RuntimeError(f"mission upload refused: {result.name} {result.detail}; "
@@ -345,14 +537,18 @@ def _fly_mission(gcs: GcsClient, config: FlightConfig, bathy: BathymetryMap, fli
     flight.mission_items = len(plan)
     flight.mission_id = result.opaque_id
     flight.planner = "localization-aware" if gcs.param_read("PLN_AWARE").param_value else "shortest"
-    arm_when_ready(gcs, config.arm_timeout_s)
+    arm_when_ready(gcs, config.arm_timeout_s())
     start = gcs.wait_for("GLOBAL_POSITION_INT", 5.0)
     flight.start_en_m = _en(bathy, start.lat / 1e7, start.lon / 1e7)
     flight.goal_en_m, length_m, extra_s = mission_outline(plan, bathy, flight.start_en_m)
     flight.goal_time_s = start.time_boot_ms / 1e3
-    speed = _mission_speed(plan, 1.5 if key == "salish-sea" else 1.0)
-    limit_s = config.time_limit_s or (3.0 * length_m / speed + 120.0 + extra_s)
-    wall_limit_s = limit_s / max(config.speedup, 1.0) + 60.0 if config.speedup else limit_s + 60.0
+    flight.planned_length_m = length_m
+    speed = _mission_speed(plan, flight.cruise_speed_m_s if flight.cruise_speed_m_s > 0
+                           else config.profile.cruise_speed_m_s)
+    limit_s = config.time_limit_s or (
+        config.profile.time_budget_factor * length_m / speed + TIME_LIMIT_MARGIN_S + extra_s)
+    flight.time_limit_s = limit_s
+    wall_limit_s = config.wall_bound_s(limit_s) + 60.0
     route: list[tuple[float, float]] = []
     reached: list[int] = []
 

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot.service.telemetry import statustexts
 from mission import cli as mission_cli
 from mission.bathymetry import BathymetryMap
 from mission.geodesy import Georeference
@@ -54,7 +55,8 @@ def sea_plan(n: int = 4) -> MissionPlan:
 
 class UdpVehicle(threading.Thread):
     def __init__(self, *, plan: MissionPlan = MissionPlan(), answer_commands: bool = True,
-                 command_results: dict[int, int] | None = None, send_to: tuple[str, int] | None = None) -> None:
+                 command_results: dict[int, int] | None = None, send_to: tuple[str, int] | None = None,
+                 command_texts: dict[int, str] | None = None) -> None:
         super().__init__(daemon=True)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
@@ -64,6 +66,9 @@ class UdpVehicle(threading.Thread):
         self.server = VehicleMissionServer(validator=MissionValidator(bathymetry=MAP), sysid=1, plan=plan)
         self.answer_commands = answer_commands
         self.command_results = {M.MAV_CMD_MISSION_START: M.MAV_RESULT_UNSUPPORTED, **(command_results or {})}
+        # A STATUSTEXT after a command's ACK, split into 50-character chunks as the autopilot does.
+        self.command_texts = dict(command_texts or {})
+        self.text_id = 0
         self.commands: list[tuple[int, tuple[float, ...]]] = []
         self.peers: set[tuple[str, int]] = set()
         self.send_to = send_to
@@ -108,6 +113,10 @@ class UdpVehicle(threading.Thread):
         result = self.command_results.get(msg.command, M.MAV_RESULT_ACCEPTED)
         self._send(M.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()),
                    addr)
+        if msg.command in self.command_texts:
+            self.text_id += 1
+            for chunk in statustexts(M.MAV_SEVERITY_WARNING, self.command_texts[msg.command], self.text_id):
+                self._send(chunk, addr)
         if msg.command == M.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) == M.MAVLINK_MSG_ID_HOME_POSITION:
             self._send(M.MAVLink_home_position_message(411500000, -87500000, 0, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0), addr)
 
@@ -268,6 +277,52 @@ def test_commands_arm_mode_start():
         (M.MAV_CMD_MISSION_START, (0.0, 0.0)),
         (M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0.0)),
     ]
+
+
+def test_a_long_refusal_is_printed_whole():
+    """The vehicle's reason comes in 50-character STATUSTEXT chunks; lauv-mission prints it as one text."""
+    reason = ("Arming refused: IMU calibrating (12/120 s): the vehicle must rest at the surface "
+              "until its biases are measured")
+    assert len(reason) > 100
+    with UdpVehicle(command_results={M.MAV_CMD_COMPONENT_ARM_DISARM: M.MAV_RESULT_TEMPORARILY_REJECTED},
+                    command_texts={M.MAV_CMD_COMPONENT_ARM_DISARM: reason}) as v:
+        r = run_cli(*connect(v), "arm")
+    assert r.returncode == 3 and "MAV_RESULT_TEMPORARILY_REJECTED" in r.stderr
+    assert f"vehicle: {reason}\n" in r.stderr
+    assert [line for line in r.stderr.splitlines() if line.startswith("vehicle: ")] == [f"vehicle: {reason}"]
+
+
+def test_session_reassembles_chunks_and_flushes_a_lost_end():
+    """Session.pump on a scripted link: whole texts in Session.texts and to on_text, in order."""
+    chunks = statustexts(M.MAV_SEVERITY_WARNING, "Z" * 120, 3)
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    parser = new_parser()
+    received = [m for c in chunks for m in parse_datagram(parser, c.pack(mav))[0]]
+    clock = [0.0]
+
+    class ScriptedLink:
+        url = "udpout://127.0.0.1:9"
+
+        def __init__(self, batches):
+            self.batches = list(batches)
+
+        def send(self, msg):
+            pass
+
+        def receive(self, wait_s):
+            clock[0] += 0.1
+            return self.batches.pop(0) if self.batches else []
+
+    session = mission_cli.Session(ScriptedLink([received[:1], received[2:]]), clock=lambda: clock[0])
+    seen = []
+    session.on_text = lambda severity, text, now: seen.append(text)
+    session.pump(0.0)
+    session.pump(0.0)  # the middle chunk never comes
+    assert session.texts == []
+    for _ in range(12):  # ~1.2 s of silence
+        session.pump(0.0)
+    flushed = "Z" * 50 + "[...]" + "Z" * 20
+    assert session.texts == [(M.MAV_SEVERITY_WARNING, flushed)] and seen == [flushed]
 
 
 def test_command_without_ack_exits_4_after_bounded_retries():

@@ -282,9 +282,12 @@ def test_respread_at_most_once_per_period_while_the_filter_stays_inconsistent():
             held += 1
         seen = len(loop.notices)
     times = [t for t, x in loop.texts(t0) if RESPREAD_RE.match(x)]
-    # Never sooner than the period, and as soon as it allows (to the 0.2 s the watch runs at).
-    assert len(times) >= 5, times
-    assert all(period_s - 1e-6 <= b - a <= period_s + 0.5 for a, b in zip(times, times[1:])), times
+    # Never sooner than the period; the first one as soon as it allows (to the 0.2 s the watch
+    # runs at). Later ones wait for the innovation window to fill again after each re-spread
+    # (the wider cloud predicts a wider spread of ranges, so the test needs a few seconds).
+    assert len(times) >= 4, times
+    assert all(b - a >= period_s - 1e-6 for a, b in zip(times, times[1:])), times
+    assert times[1] - times[0] <= period_s + 0.5, times
     assert loop.nav.filter.n_respreads - before == len(times)
     assert held > 0, "the period never had to hold a re-spread back"
     # One CRITICAL per episode, not one per failed test.

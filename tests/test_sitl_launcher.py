@@ -14,6 +14,7 @@ as a ground station (arm, GUIDED, SET_POSITION_TARGET_LOCAL_NED) and writes the 
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -62,6 +63,8 @@ def test_report_and_goal_reached(two_runs):
     assert row["real_time_factor"] > 5.0
     assert (out / "run_sitl-toy.png").stat().st_size > 10_000
     assert "real-time factor" in proc.stdout
+    assert f"logs in {out / 'logs'}" in proc.stderr  # --keep-logs: kept, and said where
+    assert math.isfinite(row["consistency"]) and math.isfinite(row["crlb_rmse_m"])
 
 
 def test_same_seed_same_trajectory(two_runs):
@@ -133,3 +136,54 @@ def test_lauv_sitl_mission_arguments(tmp_path):
     assert missing.returncode == 2 and "no such file" in missing.stderr
     both = run("--mission", str(ROOT / "examples" / "toy-mission.plan"), "--goal-east", "40", "--goal-north", "20")
     assert both.returncode == 2 and "not both" in both.stderr
+
+
+# --- goals that are and are not reached (short toy flights; --no-zenoh: no shared port) -------------
+def _sitl(tmp_path: Path, *args: str, timeout_s: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
+    # TMPDIR here: the flight's temporary lauv-sitl-* folder is made (and must be removed) in tmp_path.
+    env = dict(os.environ, TMPDIR=str(tmp_path))
+    return subprocess.run(
+        [sys.executable, "-m", "sitl", "--out", str(tmp_path / "out"), "--no-progress", "--no-figures", "--no-zenoh",
+         *args],
+        capture_output=True, text=True, timeout=timeout_s, start_new_session=True, cwd=str(ROOT), env=env,
+    )
+
+
+def _leftovers(tmp_path: Path) -> list[Path]:
+    return sorted(tmp_path.glob("lauv-sitl-*"))
+
+
+def test_a_near_goal_reports_consistency_and_the_crlb(tmp_path):
+    proc = _sitl(tmp_path, "--goal-east", "30", "--goal-north", "15", "--seed", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = json.loads((tmp_path / "out" / "results.json").read_text())[0]
+    assert row["reached_goal"] == 1.0 and row["grounded"] == 0.0
+    assert math.isfinite(row["consistency"]) and 0.0 <= row["consistency"] <= 1.0
+    assert math.isfinite(row["crlb_rmse_m"]) and 0.0 < row["crlb_rmse_m"] < 5.0
+    settings = row["settings"]
+    assert settings["profile"] == "toy" and settings["dt_s"] == 0.02 and settings["cruise_speed_m_s"] == 1.5
+    assert settings["goal_radius_m"] == 3.0 and settings["n_particles"] == 200
+    assert "consistency" in proc.stdout and "CRLB" in proc.stdout
+    assert _leftovers(tmp_path) == [] and "logs in" not in proc.stderr
+
+
+def test_an_unreachable_goal_exits_3_with_one_line_why(tmp_path):
+    proc = _sitl(tmp_path, "--goal-east", "75", "--goal-north", "45", "--time-limit", "5")
+    assert proc.returncode == 3, proc.stderr[-3000:]
+    [reason] = [line for line in proc.stderr.splitlines() if line.startswith("lauv-sitl:")]
+    assert reason.startswith("lauv-sitl: goal not reached: the truth came within ") and "5 s time limit" in reason
+    row = json.loads((tmp_path / "out" / "results.json").read_text())[0]  # the report is still written
+    assert row["reached_goal"] == 0.0 and row["arrived_by"] == "time limit"
+    assert _leftovers(tmp_path) == []
+
+
+def test_a_refused_goal_exits_3_with_the_autopilot_s_whole_reason(tmp_path):
+    """The bump top at (25, 33) is 24 m deep: too shallow at 25 m. The refusal is longer than one
+    50-character STATUSTEXT chunk and must arrive whole."""
+    proc = _sitl(tmp_path, "--goal-east", "25", "--goal-north", "33", "--depth", "25")
+    assert proc.returncode == 3, proc.stderr[-3000:]
+    [reason] = [line for line in proc.stderr.splitlines() if line.startswith("lauv-sitl:")]
+    assert reason.startswith("lauv-sitl: goal (25.0, 33.0) refused by the autopilot: Goal refused: ")
+    assert reason.endswith("(vehicle depth 25.0 m + clearance 2.0 m)") and len(reason.split(": ", 2)[2]) > 100
+    # A failed flight's temporary folder goes too (only --keep-logs keeps logs, and then says where).
+    assert _leftovers(tmp_path) == [] and "logs in" not in proc.stderr
