@@ -225,6 +225,11 @@ class ParticleFilterParams:
     # patches in the window (>= 1). 0 = off.
     nis_window_s: float = 5.0
     nis_quantile: float = 0.99
+    # A stricter level for ACTING on a divergence (re-spreading the cloud or surfacing, which
+    # discard what the filter knows): flagged at nis_quantile, acted on at this one. On the
+    # harbour a filter 10-16 m off near the goal read NIS 6.7 against the 0.99 level's 6.6 for
+    # a moment; re-spread there, it was lost (SITL). Consistent filters stayed below both.
+    nis_action_quantile: float = 0.999
     nis_min_pings: int = 10  # no verdict from fewer pings in the window
     dtype: str = "float64"  # or "float32" (halves memory; the random stream is the same)
     # "numpy": the reference implementation in this module; "fast": fused numba kernels (same
@@ -266,6 +271,9 @@ class ParticleFilterParams:
                 raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
         if not (0.5 < self.nis_quantile < 1):
             raise ValueError(f"nis_quantile must be in (0.5, 1), got {self.nis_quantile!r}")
+        if not (self.nis_quantile <= self.nis_action_quantile < 1):
+            raise ValueError(
+                f"nis_action_quantile must be in [nis_quantile, 1), got {self.nis_action_quantile!r}")
         if isinstance(self.nis_min_pings, bool) or not isinstance(self.nis_min_pings, int) or self.nis_min_pings < 1:
             raise ValueError(f"nis_min_pings must be an integer >= 1, got {self.nis_min_pings!r}")
         for name in ("sonar_sigma_m", "not_localised_spread_m"):
@@ -812,9 +820,11 @@ class ParticleFilter:
             self._nis.popleft()
         del m
 
-    def nis_status(self) -> tuple[float, float, int]:
-        """(window mean of the NIS, its threshold, pings in the window); mean NaN when too few."""
+    def nis_status(self, quantile: float | None = None) -> tuple[float, float, int]:
+        """(window mean of the NIS, its threshold at ``quantile`` (default nis_quantile), pings in
+        the window); mean NaN when too few."""
         p = self._params
+        quantile = p.nis_quantile if quantile is None else quantile
         n = len(self._nis)
         if p.nis_window_s <= 0 or n < p.nis_min_pings:
             return math.nan, math.inf, n
@@ -826,12 +836,18 @@ class ParticleFilter:
             dof = max(1, int(span_m / p.map_error_length_m))
         else:
             dof = n
-        return mean, _chi2_mean_threshold(dof, p.nis_quantile), n
+        return mean, _chi2_mean_threshold(dof, quantile), n
 
     @property
     def diverged(self) -> bool:
         """The innovation test says the cloud does not explain the pings (see nis_status)."""
         mean, threshold, _ = self.nis_status()
+        return bool(mean > threshold)
+
+    @property
+    def divergence_confirmed(self) -> bool:
+        """The innovation test fails at the stricter nis_action_quantile: act on it."""
+        mean, threshold, _ = self.nis_status(self._params.nis_action_quantile)
         return bool(mean > threshold)
 
     def respread(self, sigma_m: float, *, sigma_theta_rad: float | None = None) -> None:

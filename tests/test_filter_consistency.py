@@ -189,7 +189,10 @@ def test_a_filter_started_100_m_off_is_flagged_within_10_s(seed):
     pings within a few metres. (With 3 m relief one seed in four starts where the depths agree
     within the map error for 6 s: no test can tell those apart, and it was flagged at 11 s.)"""
     bathy = rugged(seed, relief_m=5.0)
-    samples, _ = straight_samples(bathy, bathy, seed, dt_s=0.1, duration_s=30.0, start=(100.0, 200.0))
+    # At the survey profile's cruise speed (1.5 m/s): the evidence a test can have grows with
+    # the terrain flown over, not with time.
+    samples, _ = straight_samples(bathy, bathy, seed, dt_s=0.1, duration_s=30.0, start=(100.0, 200.0),
+                                  speed_m_s=1.5)
     params = ParticleFilterParams(n_particles=2000, resample_period=None, ess_threshold_fraction=0.5,
                                   sonar_sigma_m=0.2, map_sigma_m=0.3, map_error_length_m=10.0)
     pf = make(params, bathy, seed, start=(100.0, 100.0))  # the truth is at (100, 200)

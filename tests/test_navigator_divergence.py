@@ -236,9 +236,8 @@ def test_wrong_start_100_m_off_is_flagged_within_10_s():
             flagged_s, episode = loop.t, loop.nav.divergence
             est = loop.nav.estimate
             # Its localised flag (which SYS_STATUS AHRS and the position bits follow) is down
-            # (the re-spread cloud is wide; the test's window starts again with it), and arming
-            # would be refused.
-            assert not est.localised and est.spread_m > 2 * loop.nav.filter.params.not_localised_spread_m
+            # (the innovation test failed), and arming would be refused.
+            assert not est.localised and est.diverged
             assert loop.nav.prearm_problem().startswith("navigation diverged: innovation test failed")
             assert loop.error_m() > 50.0
     # The premise: 100 m east, this seafloor is metres different from under the vehicle.
@@ -248,9 +247,10 @@ def test_wrong_start_100_m_off_is_flagged_within_10_s():
     critical = loop.texts(t0, CRITICAL)
     match = DIVERGED_RE.match(critical[0][1])
     assert match and critical[0][0] == flagged_s and float(match.group(1)) > float(match.group(2))
-    # FS_NAV_ACTION 0 (default): re-spread at once, by max(3 x the spread before, 5 cells).
+    # FS_NAV_ACTION 0 (default): re-spread, by max(3 x the spread before, 5 cells), once the
+    # test also fails at the stricter action level -- within the same 10 s here.
     respreads = [(t, x) for t, x in loop.texts(t0, WARNING) if RESPREAD_RE.match(x)]
-    assert respreads and respreads[0][0] == flagged_s and loop.nav.filter.n_respreads >= 1
+    assert respreads and flagged_s <= respreads[0][0] <= t0 + 10.0 and loop.nav.filter.n_respreads >= 1
     assert 0.0 < episode.spread_before_m < 5.0  # the spread of the (wrong) tight cloud
     expected = max(3.0 * episode.spread_before_m, 5.0 * RUGGED.cell_m)
     assert int(RESPREAD_RE.match(respreads[0][1]).group(1)) == round(expected)

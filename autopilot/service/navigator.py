@@ -39,9 +39,9 @@ averaging time (``SurfaceFixParams.settle_s``) and the profile's IMU calibration
 dive starts with were measured over at least that long at rest.
 
 Divergence (:meth:`Navigator._watch_divergence`): when the filter fails its innovation test
-(``NavEstimate.diverged``) or its weights collapse onto a few particles while the cloud is small
-(the ESS collapse ``NavEstimate.localised`` reflects), a divergence episode begins: one CRITICAL
-notice, then the FS_NAV_ACTION: 0 re-spreads the cloud around its estimate (sigma = max(3 x the
+(``NavEstimate.diverged``), a divergence episode begins: one CRITICAL
+notice; once the test also fails at the stricter ``nis_action_quantile`` (0.999), the
+FS_NAV_ACTION: 0 re-spreads the cloud around its estimate (sigma = max(3 x the
 spread reported before the divergence, 5 map cells), heading 0.2 rad) and flies on, again at most
 once per FS_NAV_RESPREAD seconds of simulation time while the filter stays inconsistent; 1 asks
 the service to surface (:meth:`Navigator.take_surface_request`: the service switches to SURFACE,
@@ -565,10 +565,11 @@ class Navigator:
         est = self.estimate
         pf = self.filter
         assert est is not None and pf is not None
-        # localised = small spread, no ESS collapse, innovation test passed: a small cloud that
-        # is not localised yet passes the test has collapsed onto a few particles.
-        collapsed = not est.localised and not est.diverged and est.spread_m <= pf.params.not_localised_spread_m
-        if not (est.diverged or collapsed):
+        # Only the innovation test starts an episode. An ESS collapse at a resampling clears
+        # "localised" (health bits) but is no divergence by itself: a wide cloud over flat floor
+        # that reaches informative terrain contracts in a few pings, which is the filter working.
+        # Treated as one, it re-spread a filter 5 m off by 89 m on the harbour and lost it (SITL).
+        if not est.diverged:
             if est.localised:
                 self._spread_before_m = est.spread_m
             ep = self._divergence
@@ -587,18 +588,22 @@ class Navigator:
         values = self._params.values()
         action = int(values["FS_NAV_ACTION"])
         if self._divergence is None:
-            if est.diverged:
-                mean, threshold, _ = pf.nis_status()
-                reason = f"innovation test failed (NIS {mean:.1f} > {threshold:.1f})"
-            else:
-                reason = f"particle weights collapsed (ESS < {100 * pf.params.min_ess_fraction:g} % of M)"
+            mean, threshold, _ = pf.nis_status()
+            reason = f"innovation test failed (NIS {mean:.1f} > {threshold:.1f})"
             before = self._spread_before_m if math.isfinite(self._spread_before_m) else est.spread_m
-            surfacing = action == tuning.FS_NAV_SURFACE and armed and mode is not Mode.SURFACE
-            self._divergence = Divergence(start_s=time_s, reason=reason, spread_before_m=before, surfacing=surfacing)
+            self._divergence = Divergence(start_s=time_s, reason=reason, spread_before_m=before, surfacing=False)
             log.error("navigation diverged at %.1f s: %s", time_s, reason)
             self._notices.append((mavlink.MAV_SEVERITY_CRITICAL, f"Navigation diverged: {reason}"))
-            if surfacing:
+        # Flagged at the filter's nis_quantile (health, notice); acted on only once the test
+        # fails at its stricter nis_action_quantile: both actions discard what the filter knows.
+        if not pf.divergence_confirmed:
+            return False
+        ep = self._divergence
+        if action == tuning.FS_NAV_SURFACE:
+            if not ep.surfacing and armed and mode is not Mode.SURFACE:
+                self._divergence = replace(ep, surfacing=True)
                 self._surface_request = "Failsafe: navigation diverged, surfacing"
+            return False
         if action != tuning.FS_NAV_RESPREAD:
             return False
         # At most one re-spread per FS_NAV_RESPREAD, across episodes: a filter that stays
