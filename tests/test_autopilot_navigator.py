@@ -196,7 +196,8 @@ def test_auto_flies_a_mission_on_the_estimate():
             break
     assert reached == [0, 1, 2, 3] and loop.nav.mission.state is MissionState.COMPLETE
     assert closest[0] < 3.0 and closest[2] < 3.0  # the truth passed the waypoints
-    assert (0, 1.0) in speeds and (2, 1.3) in speeds  # DO_CHANGE_SPEED applies to the later leg
+    # GUID_SPEED (the toy profile's 1.5 m/s) on the first leg; DO_CHANGE_SPEED applies to the later one.
+    assert (0, 1.5) in speeds and (2, 1.3) in speeds
     assert loop.truth.depth_m < 0.8 and loop.cmd.thrust_n == 0.0 and loop.cmd.depth_cmd_m == 0.0  # surfaced
     assert loop.nav.active_route is None and first_id > 0
     # Leaving AUTO after completion, then back: the mission starts over.

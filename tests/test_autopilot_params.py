@@ -29,7 +29,9 @@ def test_defaults_build_the_components(toy):
     assert config.filter.n_particles == 200 and config.filter.resample_period == 130
     assert config.filter.estimate_imu_bias
     assert config.vehicle_depth_m == 20.0
-    assert config.guidance.lookahead_m == 4.0 and config.guidance.acceptance_radius_m == 1.0
+    # The toy flight profile's guidance (mission.flight_profile), as lauv-reproduce flies it.
+    assert config.guidance.lookahead_m == 5.0 and config.guidance.acceptance_radius_m == 1.0
+    assert config.guidance.cruise_speed_m_s == 1.5
     planner = tuning.planner_params(values)
     assert planner.alpha == pytest.approx(0.3) and planner.lambda_goal == 100.0 and planner.gamma == 1.0
     assert all(len(s.name) <= 16 for s in table.specs)

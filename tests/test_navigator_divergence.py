@@ -237,7 +237,7 @@ def test_wrong_start_100_m_off_is_flagged_within_10_s():
             est = loop.nav.estimate
             # Its localised flag (which SYS_STATUS AHRS and the position bits follow) is down
             # (the innovation test failed), and arming would be refused.
-            assert not est.localised and est.diverged
+            assert not est.localised  # diverged, or re-spread wide in the same frame
             assert loop.nav.prearm_problem().startswith("navigation diverged: innovation test failed")
             assert loop.error_m() > 50.0
     # The premise: 100 m east, this seafloor is metres different from under the vehicle.

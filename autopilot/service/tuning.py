@@ -23,8 +23,9 @@ cells <= 50 m) 5000 particles, ESS resampling at M/2, the map's survey error as 
 compass fused underwater. The PF_* values of the table are overrides of that profile's filter, so
 the settings no parameter exposes (process-noise densities, bias walks, the not-localised
 threshold) stay the profile's. The paper's planner (alpha 0.3, lambda_G 100, lambda_c 1, gamma 1)
-and depth (20 m). GUID_LOOKAHEAD and GUID_ACC_RAD default to a scale of the map's cell size (4 m
-and 1 m on the 1 m toy grid, as ``lauv-reproduce``; 400 m and 300 m on the 2 km Salish Sea grid).
+and depth (20 m). GUID_SPEED, GUID_LOOKAHEAD and GUID_ACC_RAD default to the map's flight
+profile, as ``lauv-reproduce`` flies it (toy 1.5 m/s, 5 m, 1 m; survey maps 1.5 m/s, 20 m, 10 m;
+the Salish Sea 1.5 m/s, 400 m, 300 m).
 
 FS_NAV_ACTION (modelled on ArduSub's FS_EKF_ACTION) says what the navigator does when the filter
 fails its innovation test (:mod:`autopilot.service.navigator`): 0 re-spread the cloud and go on,
@@ -60,11 +61,16 @@ PF_PARTICLES_MAX = 100_000
 
 
 def default_lookahead_m(bathymetry: BathymetryMap) -> float:
-    return max(4.0, 0.2 * bathymetry.cell_m)
+    """The map's flight profile's LOS lookahead (mission.flight_profile), as lauv-reproduce flies."""
+    return profile_for(bathymetry).lookahead_m
 
 
 def default_acceptance_radius_m(bathymetry: BathymetryMap) -> float:
-    return max(1.0, 0.15 * bathymetry.cell_m)
+    return profile_for(bathymetry).acceptance_radius_m
+
+
+def default_cruise_speed_m_s(bathymetry: BathymetryMap) -> float:
+    return profile_for(bathymetry).cruise_speed_m_s
 
 
 def _filter_builder(
@@ -130,7 +136,7 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
                   description="planner: discount gamma"),
         ParamSpec(name="PLN_CLEARANCE", kind=REAL, default=2.0, min_value=0.0, max_value=100.0, units="m",
                   takes_effect=NEXT_GOAL, description="planner: seafloor clearance below the mission depth"),
-        ParamSpec(name="GUID_SPEED", kind=REAL, default=1.0, min_value=0.0, max_value=1.6, units="m/s",
+        ParamSpec(name="GUID_SPEED", kind=REAL, default=default_cruise_speed_m_s(bathymetry), min_value=0.0, max_value=1.6, units="m/s",
                   takes_effect=AT_SURFACE, description="guidance: cruise speed (1.6 m/s is full thrust)"),
         ParamSpec(name="GUID_LOOKAHEAD", kind=REAL, default=default_lookahead_m(bathymetry), min_value=0.0,
                   max_value=big, units="m", takes_effect=AT_SURFACE, description="guidance: LOS lookahead"),
