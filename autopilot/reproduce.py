@@ -272,24 +272,26 @@ def compass_bias_rad(scenario: Scenario, seed: int) -> float:
 
 
 def crlb_params(scenario: Scenario) -> CrlbParams:
-    """The bound's noise: the SIMULATOR's (the truth's), as densities, and the filter's prior.
+    """The bound's noise: the SIMULATOR's (the truth's), as densities, from an exactly known
+    start (the reproduction initialises the filter at the true start pose, so the initial error
+    is 0 whatever spread the filter assumes; a 1 m prior here put the toy's bound above the
+    filter's error).
 
     Map error enters as white (sonar^2 + world^2 per ping): an optimistic bound when the real
     error is correlated along the track, which it is -- a lower bound still.
     """
     dt = scenario.dt_s
-    f = scenario.filter
     return CrlbParams(
         accel_density_m_s2_rthz=scenario.imu.accel_sigma_m_s2 * math.sqrt(dt),
         gyro_density_rad_s_rthz=scenario.imu.gyro_sigma_rad_s * math.sqrt(dt),
         sonar_sigma_m=SonarParams().sigma_m,
         map_sigma_m=scenario.world_error_m,
         compass_sigma_rad=CompassParams().sigma_rad if scenario.compass else 0.0,
-        init_sigma_east_m=f.init_sigma_east_m,
-        init_sigma_north_m=f.init_sigma_north_m,
-        init_sigma_theta_rad=f.init_sigma_theta_rad,
-        init_sigma_u_m_s=f.init_sigma_u_m_s,
-        init_sigma_v_m_s=f.init_sigma_v_m_s,
+        init_sigma_east_m=0.0,
+        init_sigma_north_m=0.0,
+        init_sigma_theta_rad=0.0,
+        init_sigma_u_m_s=0.0,
+        init_sigma_v_m_s=0.0,
     )
 
 
