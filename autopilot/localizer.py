@@ -802,7 +802,10 @@ class ParticleFilter:
         idx = self._nis_idx
         self._normalise_log_w()
         self._wcache = None
-        w = np.exp(self._log_w[idx])
+        # Normalised on the subsample's own best: the cloud's best particle may not be in it, and
+        # exp(log_w) of the subsample alone can underflow to all zeros.
+        lw = self._log_w[idx]
+        w = np.exp(lw - lw.max())
         pred = self._map.depth_at(self._x[EAST, idx], self._x[NORTH, idx]) - vehicle_depth_m
         ok = np.isfinite(pred)
         self._t_nis_s += self._dt_since_ping_s
@@ -810,7 +813,9 @@ class ParticleFilter:
         if not ok.any():
             e = math.inf  # the whole cloud is off the map or over holes: nothing predicts the ping
         else:
-            w = w[ok] / w[ok].sum()
+            w = w[ok]
+            total = w.sum()
+            w = w / total if total > 0 else np.full(w.size, 1.0 / w.size)
             mean = float(w @ pred[ok])
             var = float(w @ (pred[ok] - mean) ** 2)
             e = (sonar_range_m - mean) ** 2 / (self._ping_var_m2[1] + var)
