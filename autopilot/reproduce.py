@@ -41,11 +41,12 @@ from autopilot.localizer import ParticleFilterParams
 from autopilot.planner import PlannedRoute, PlannerParams, plan_route, plan_shortest_route
 from mission import builtin_maps
 from mission.bathymetry import MapError
+from mission.cli_types import non_negative, positive
 from mission.flight_profile import imu_noise_scale, profile_for
 from mission.maps import load_map
 from sim_vehicle.lockstep import seed_streams
 from sim_vehicle.sensors import CompassParams, ImuNoise, SonarParams
-from sim_vehicle.world import WorldParams, make_world
+from sim_vehicle.world import WorldParams, load_world, make_world
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,7 @@ class Scenario:
     # The simulated seafloor: the map plus a smooth error field (sim_vehicle.world); 0 = the map.
     world_error_m: float = 0.0
     world_error_length_m: float | None = None  # None: two map cells
+    world_file: str | None = None  # another grid as the truth (sim_vehicle.world.load_world)
     compass: bool = False  # the autopilot fuses a compass (filter.compass_sigma_rad > 0)
     compass_bias_sigma_deg: float = 0.0  # the simulated compass's deviation: N(0, this) per seed
     filter: ParticleFilterParams = field(default_factory=terrain_nav_filter_params)
@@ -122,7 +124,13 @@ def harbour_scenarios(map_path: Path) -> list[Scenario]:
         filter=filter_params_for(profile, bathy),
         description=f"paper Figs. 6-7 on the Leixoes harbour survey {map_path.name}: depth 2 m, world error {profile.world_error_m} m",
     )
-    return [replace(base, name=f"harbour-{p}", planner=p) for p in PLANNERS]
+    scenarios = [replace(base, name=f"harbour-{p}", planner=p) for p in PLANNERS]
+    # The paper's sensors only: dead reckoning on the IMU alone (no compass, no sonar), the
+    # baseline the paper's filter is measured against.
+    imu_only = replace(base.filter, compass_sigma_rad=0.0, compass_bias_sigma_rad=0.0)
+    scenarios.append(replace(base, name="harbour-dead-reckoning-imu-only", planner="dead-reckoning",
+                             compass=False, filter=imu_only))
+    return scenarios
 
 
 def _table1_imu(dt_s: float) -> ImuNoise:
@@ -183,7 +191,7 @@ def scenario_by_name(harbour_map: Path | None = DEFAULT_HARBOUR_MAP) -> dict[str
 
 SCENARIO_NAMES = (
     "toy-shortest", "toy-localization-aware",
-    "harbour-shortest", "harbour-localization-aware", "harbour-dead-reckoning",
+    "harbour-shortest", "harbour-localization-aware", "harbour-dead-reckoning", "harbour-dead-reckoning-imu-only",
     "salish-sea-shortest", "salish-sea-localization-aware",
 )
 
@@ -219,7 +227,9 @@ def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, 
         compass=CompassParams(bias_rad=compass_bias_rad(scenario, seed)),
     )
     world = None
-    if scenario.world_error_m > 0:
+    if scenario.world_file is not None:
+        world = load_world(scenario.world_file, bathy)
+    elif scenario.world_error_m > 0:
         # Seeded as lauv-sim seeds its world (sim_vehicle.lockstep.seed_streams), so that the
         # same seed flies over the same seafloor in-process and in SITL.
         world = make_world(
@@ -415,6 +425,12 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--harbour-map", type=Path, default=DEFAULT_HARBOUR_MAP, metavar="FILE",
                     help=f"the Leixoes survey apdl-large.npz for the harbour-* scenarios (default {DEFAULT_HARBOUR_MAP}; "
                          "skipped when absent)")
+    world = ap.add_mutually_exclusive_group()
+    world.add_argument("--world-error-m", type=non_negative, metavar="SIGMA",
+                       help="the simulated seafloor: the map plus a smooth error field of this sigma, for every scenario "
+                            "(default: the map's flight profile: 0.3 m on the harbour, 0 on the toy and the Salish Sea)")
+    world.add_argument("--world", metavar="FILE", help="another grid as the simulated seafloor (every scenario's map must overlap it)")
+    ap.add_argument("--world-error-length-m", type=positive, metavar="L", help="correlation length of the error field (default two cells)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -436,6 +452,19 @@ def cli(argv: list[str] | None = None) -> int:
     if missing:
         print(f"lauv-reproduce: {', '.join(missing)} skipped: no harbour map at {args.harbour_map}", file=sys.stderr)
     scenarios = [table[n] for n in wanted if n in table]
+    if args.world is not None:
+        if args.world_error_length_m is not None:
+            ap.error("--world-error-length-m applies to --world-error-m, not to --world")
+        try:
+            for sc in scenarios:
+                load_world(args.world, load_map(sc.map_name))  # refuse a non-overlapping world now
+        except (MapError, OSError) as exc:
+            ap.error(f"--world: {exc}")
+        scenarios = [replace(sc, world_file=args.world, world_error_m=0.0) for sc in scenarios]
+    if args.world_error_m is not None:
+        scenarios = [replace(sc, world_error_m=args.world_error_m) for sc in scenarios]
+    if args.world_error_length_m is not None:
+        scenarios = [replace(sc, world_error_length_m=args.world_error_length_m) for sc in scenarios]
     if not scenarios:
         return 0
     run(scenarios, args.seeds, args.out, workers=args.workers, figures=not args.no_figures, progress=not args.no_progress)
