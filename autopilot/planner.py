@@ -589,6 +589,30 @@ def _snap(
     return en, cell
 
 
+def discount_horizon_moves(params: PlannerParams, best_payoff: float) -> float:
+    """Moves beyond which, with gamma < 1, arriving is worth less than circling (inf if never).
+
+    Arriving from n moves away over flat ground (each move costs 1 + lambda_c) is worth
+    V(n) = gamma^n lambda_G - (1 + lambda_c) gamma (1 - gamma^n) / (1 - gamma); circling between
+    the two best cells (payoff ``best_payoff`` R, cost 1 - R a move) is worth
+    -gamma (1 - R) / (1 - gamma). The first n with V(n) below that is the horizon: from farther
+    away the optimal discounted policy circles instead of going to the goal (the module
+    docstring's pathology). Orthogonal moves (cost 1) make this the farthest such horizon.
+    """
+    gamma = params.gamma
+    if gamma >= 1.0:
+        return math.inf
+    flat_cost = 1.0 + params.lambda_cost
+    cycle_cost = 1.0 - best_payoff
+    if cycle_cost >= flat_cost:
+        return math.inf  # no cycle cheaper than the way home: the goal stays visible
+    # gamma^n (lambda_G + c_f g/(1-g)) < g (c_f - c_c) / (1 - g)
+    ratio = gamma * (flat_cost - cycle_cost) / ((1.0 - gamma) * params.lambda_goal + flat_cost * gamma)
+    if ratio >= 1.0:
+        return 0.0
+    return math.log(ratio) / math.log(gamma)
+
+
 def _plan(
     bathymetry: BathymetryMap,
     start_en_m,
@@ -605,6 +629,21 @@ def _plan(
 
     if planner == "localization-aware":
         payoff = payoff_grid(bathymetry.terrain_variation, goal, params)
+        if params.gamma < 1.0:
+            # Refuse up front what the discounted problem cannot do, instead of solving it and
+            # finding a policy that circles (or a cycle in hill climbing) afterwards.
+            others = traversable.copy()
+            others[goal] = False
+            best = float(payoff[others].max()) if others.any() else -params.lambda_cost
+            horizon = discount_horizon_moves(params, best)
+            moves = max(abs(start[0] - goal[0]), abs(start[1] - goal[1]))  # fewest moves there can be
+            if moves > horizon:
+                raise PlanningError(
+                    f"with gamma = {params.gamma:g} the goal is invisible beyond {horizon:.0f} cells "
+                    f"({horizon * bathymetry.cell_m:.0f} m): circling over informative terrain is worth more "
+                    f"than arriving, and the goal is at least {moves} cells ({moves * bathymetry.cell_m:.0f} m) "
+                    f"away; use gamma = 1 (the default) or a nearer goal"
+                )
         values = solve_values(payoff, traversable, goal, params)
         tolerance_cells = params.simplify_tolerance_cells
     else:

@@ -12,6 +12,7 @@ from autopilot.planner import (
     MOVES_DRDC,
     PlannerParams,
     PlanningError,
+    greedy_route,
     merge_straight_runs,
     payoff_grid,
     plan_route,
@@ -339,10 +340,35 @@ def test_discount_makes_a_far_goal_invisible() -> None:
     # is worth more to the discounted problem than arriving, so the policy never leaves it.
     bathymetry = long_map_with_bump_near_start()
     start_en, goal_en = (390.0, 15.0), (5.0, 15.0)
-    with pytest.raises(PlanningError, match="cycles"):
+    with pytest.raises(PlanningError, match=r"invisible beyond 110 cells \(110 m\).*at least 385 cells"):
         plan_route(bathymetry, start_en, goal_en, vehicle_depth_m=VEHICLE_DEPTH_M, params=PlannerParams(gamma=0.99))
     route = plan_route(bathymetry, start_en, goal_en, vehicle_depth_m=VEHICLE_DEPTH_M, params=PlannerParams(gamma=1.0))
     np.testing.assert_array_equal(route.cells_rc[-1], [15, 5])
+
+
+def test_discount_horizon_matches_the_solved_policy() -> None:
+    """The refusal's horizon is the discounted problem's own: from just inside it the value
+    iteration's policy reaches the goal, from a few cells beyond it the policy circles (the
+    solver is run directly, without the up-front check)."""
+    from autopilot.planner import discount_horizon_moves
+
+    params = PlannerParams(gamma=0.99)
+    horizon = discount_horizon_moves(params, best_payoff=0.0)  # M_I = 1 cells: R = 1 - lambda_c
+    assert horizon == pytest.approx(math.log(0.99 / 2.98) / math.log(0.99))  # 109.6 moves
+    assert discount_horizon_moves(PlannerParams(gamma=1.0), 0.0) == math.inf
+    assert discount_horizon_moves(params, best_payoff=-1.0) == math.inf  # flat: no cheaper cycle
+    bathymetry = long_map_with_bump_near_start()
+    trav = bathymetry.traversable(VEHICLE_DEPTH_M + params.clearance_m)
+    for goal_col, circles in ((380 - 100, False), (380 - 125, True)):
+        goal = (15, goal_col)
+        payoff = payoff_grid(bathymetry.terrain_variation, goal, params)
+        values = solve_values(payoff, trav, goal, params)
+        if circles:
+            with pytest.raises(PlanningError, match="cycles"):
+                greedy_route(values, payoff, trav, (15, 380), goal, allow_corner_cutting=False)
+        else:
+            cells = greedy_route(values, payoff, trav, (15, 380), goal, allow_corner_cutting=False)
+            assert tuple(cells[-1]) == goal
 
 
 def test_discount_without_a_cheaper_cycle_still_reaches_a_far_goal() -> None:
