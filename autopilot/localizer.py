@@ -448,11 +448,16 @@ class ParticleFilter:
 
     @property
     def log_weights(self) -> np.ndarray:
-        """Read-only view of the log-weights, normalised so that their maximum is 0."""
-        self._normalise_log_w()
-        view = self._log_w.view()
-        view.flags.writeable = False
-        return view
+        """Read-only copy of the log-weights, normalised so that their maximum is 0.
+
+        A copy, and the filter's own array is left as it is: telemetry reads this at wall-clock
+        times, and applying the fast backend's pending shift then (rather than in the next
+        update's kernel) changed the rounding of later weights, so two SITL runs of one seed
+        drifted apart (first seen at 337 s of a harbour flight).
+        """
+        out = self._log_w - self._lw_shift if self._lw_shift != 0.0 else self._log_w.copy()
+        out.setflags(write=False)
+        return out
 
     @property
     def samples_since_resample(self) -> int:
