@@ -1091,6 +1091,8 @@ class ParticleFilter:
     def _make_estimate(self, east, north, theta, u, v, var_e, cov_en, var_n, theta_sigma, ess, biases) -> NavEstimate:
         p = self._params
         m = self.n_particles
+        # 1 <= ESS <= M exactly; uniform weights can round to M (1 + 1e-16) otherwise.
+        ess = min(max(ess, 1.0), float(m))
         cov = np.array([[var_e, cov_en], [cov_en, var_n]])
         cov.setflags(write=False)
         half_trace = 0.5 * (var_e + var_n)
