@@ -46,7 +46,7 @@ from mission.flight_profile import imu_noise_scale, profile_for
 from mission.maps import load_map
 from sim_vehicle.lockstep import seed_streams
 from sim_vehicle.sensors import CompassParams, ImuNoise, SonarParams
-from sim_vehicle.world import WorldParams, load_world, make_world
+from sim_vehicle.world import WorldParams, compass_deviation_rad, load_world, make_world
 
 log = logging.getLogger(__name__)
 
@@ -274,11 +274,8 @@ def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, 
 
 
 def compass_bias_rad(scenario: Scenario, seed: int) -> float:
-    """The simulated compass's constant deviation for this seed (its own seed stream)."""
-    if scenario.compass_bias_sigma_deg <= 0:
-        return 0.0
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xC0, 0x4A)))
-    return math.radians(scenario.compass_bias_sigma_deg) * float(rng.standard_normal())
+    """The simulated compass's constant deviation for this seed (as lauv-sitl draws it)."""
+    return compass_deviation_rad(scenario.compass_bias_sigma_deg, seed)
 
 
 def crlb_params(scenario: Scenario) -> CrlbParams:

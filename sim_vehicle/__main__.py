@@ -80,6 +80,7 @@ class CliConfig:
     imu: ImuNoise
     current_east_m_s: float
     current_north_m_s: float
+    compass_deviation_rad: float
     world: WorldParams  # the error field added to the map to make the world
     world_spec: str | None  # --world: a grid that is the world instead
     server: ServerConfig
@@ -162,6 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra gyro bias, on top of Table 1 (default 0)")
     g.add_argument("--current-east", type=_finite, default=0.0, metavar="M_S", help="water current east (default 0)")
     g.add_argument("--current-north", type=_finite, default=0.0, metavar="M_S", help="water current north (default 0)")
+    g.add_argument("--compass-deviation-deg", type=_finite, default=0.0, metavar="DEG",
+                   help="constant deviation of the magnetometer's heading (default 0; lauv-sitl draws one per "
+                        "seed on survey maps)")
     g = p.add_argument_group(
         "the world (the simulator's own seafloor; the autopilot only has --map)",
         description="By default the sonar measures the map itself, which makes terrain navigation look perfect.",
@@ -238,6 +242,7 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         imu=imu,
         current_east_m_s=a.current_east,
         current_north_m_s=a.current_north,
+        compass_deviation_rad=math.radians(a.compass_deviation_deg),
         world=world,
         world_spec=a.world,
         server=server,
@@ -319,6 +324,7 @@ def sim_config(cli: CliConfig, bathymetry: BathymetryMap, world: BathymetryMap |
         sonar=cli.sonar,
         current_east_m_s=cli.current_east_m_s,
         current_north_m_s=cli.current_north_m_s,
+        compass_deviation_rad=cli.compass_deviation_rad,
     )
 
 

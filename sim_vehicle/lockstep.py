@@ -83,6 +83,9 @@ class SimConfig:
     gps: GpsParams = field(default_factory=GpsParams)
     current_east_m_s: float = 0.0
     current_north_m_s: float = 0.0
+    # The compass's constant deviation (magnetic deviation, mounting): the magnetometer reads
+    # the field of heading theta + this. 0 = a perfectly calibrated compass.
+    compass_deviation_rad: float = 0.0
     mag_sigma_gauss: float = MAG_SIGMA_GAUSS
     # The true seafloor the sonar measures (a vehicle under it gets no return), in the map's
     # frame; None = the map itself.
@@ -108,7 +111,7 @@ class SimConfig:
             raise ValueError(f"SimConfig.seed must be a non-negative integer, got {self.seed!r}")
         if isinstance(self.sysid, bool) or not isinstance(self.sysid, int) or not 1 <= self.sysid <= 255:
             raise ValueError(f"SimConfig.sysid must be in 1..255, got {self.sysid!r}")
-        for name in ("current_east_m_s", "current_north_m_s", "mag_sigma_gauss"):
+        for name in ("current_east_m_s", "current_north_m_s", "mag_sigma_gauss", "compass_deviation_rad"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"SimConfig.{name} must be finite, got {getattr(self, name)!r}")
         if self.mag_sigma_gauss < 0:
@@ -213,7 +216,7 @@ class FrameSimulator:
         cfg = self._config
         # Two draws always, whatever the heading, so the compass stream stays aligned.
         noise = mag_rng.standard_normal(2)
-        mx, my = hil_codec.earth_field_body_gauss(after.theta_rad)
+        mx, my = hil_codec.earth_field_body_gauss(after.theta_rad + cfg.compass_deviation_rad)
         mag = (mx + cfg.mag_sigma_gauss * float(noise[0]), my + cfg.mag_sigma_gauss * float(noise[1]))
         c, s = math.cos(after.theta_rad), math.sin(after.theta_rad)
         ve = c * after.u_m_s - s * after.v_m_s + cfg.current_east_m_s

@@ -256,3 +256,16 @@ def _check_same_frame(world: BathymetryMap, bathymetry: BathymetryMap) -> None:
             f"world {world.name!r} and map {bathymetry.name!r} are in different frames; "
             "use load_world to resample a grid into the map's frame"
         )
+
+
+def compass_deviation_rad(sigma_deg: float, seed: int) -> float:
+    """The simulated compass's constant deviation for a run: N(0, sigma_deg), drawn from its own
+    stream of ``seed`` (so the sensors' and the world's streams do not move). ``lauv-sitl`` and
+    ``lauv-reproduce`` both draw it here: the same seed has the same compass in both.
+    """
+    if not (math.isfinite(sigma_deg) and sigma_deg >= 0):
+        raise ValueError(f"compass deviation sigma must be finite and >= 0, got {sigma_deg!r}")
+    if sigma_deg == 0:
+        return 0.0
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xC0, 0x4A)))
+    return math.radians(sigma_deg) * float(rng.standard_normal())

@@ -127,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="correlation length of that error (default: the profile's, 2 map cells)")
     g.add_argument("--world", default=None, metavar="NAME|FILE",
                    help="another grid as the simulated seafloor instead (lauv-sim only; the autopilot has --map)")
+    g.add_argument("--compass-deviation-deg", type=_finite, default=None, metavar="DEG",
+                   help="the simulated compass's constant deviation (lauv-sim only; default: drawn per seed from "
+                        "the profile's N(0, 1.5 deg) on survey maps, 0 on the toy)")
     p.add_argument("--out", type=Path, default=Path("out/sitl"), help="output directory (default out/sitl)")
     p.add_argument("--keep-logs", action="store_true",
                    help="keep the tlog and both processes' logs in OUT/logs (default: a temporary directory, removed)")
@@ -209,7 +212,7 @@ def config_from_args(args: argparse.Namespace, bathy: BathymetryMap, *, work_dir
         goal_en_m=goal_en, goal_latlon_deg=goal_ll, goal_depth_m=args.depth, planner=args.planner,
         start_en_m=start_en, start_heading_deg=args.start_heading_deg, dt_s=args.dt,
         world_error_m=args.world_error_m, world_error_length_m=args.world_error_length_m, world_spec=args.world,
-        speedup=args.speedup, time_limit_s=args.time_limit, work_dir=work_dir, progress=not args.no_progress,
+        compass_deviation_deg=args.compass_deviation_deg, speedup=args.speedup, time_limit_s=args.time_limit, work_dir=work_dir, progress=not args.no_progress,
         mission_file=args.mission, extra_sim_args=tuple(sim_zenoh), extra_autopilot_args=tuple(ap_zenoh),
     )
     start_how = ("--start-lat/--start-lon" if start_ll is not None else "--start-east/--start-north"

@@ -64,6 +64,7 @@ from mission.mission_items import (
     Waypoint,
 )
 from sim_vehicle import __main__ as sim_cli  # lauv-sim's own defaults, parser and world builder
+from sim_vehicle.world import compass_deviation_rad
 from sitl.gcs_client import GcsClient, GcsTimeout
 from sitl.processes import ChildProcess, start_autopilot, start_sim
 
@@ -104,6 +105,9 @@ class FlightConfig:
     world_error_m: float | None = None  # None: profile.world_error_m
     world_error_length_m: float | None = None  # None: profile.world_error_length_cells map cells
     world_spec: str | None = None  # lauv-sim --world: a grid that is the seafloor instead
+    # The simulated compass's deviation; None: drawn per seed from N(0, profile.world_compass_bias_deg)
+    # (sim_vehicle.world.compass_deviation_rad, as lauv-reproduce draws it).
+    compass_deviation_deg: float | None = None
     speedup: float = 0.0  # simulator pace cap (0 = as fast as possible)
     time_limit_s: float | None = None  # simulation seconds of flight; None: from the planned route
     work_dir: Path
@@ -135,6 +139,12 @@ class FlightConfig:
             raise ValueError(f"particles must be >= 1, got {self.particles}")
         if self.world_spec is not None and (self.world_error_m or self.world_error_length_m is not None):
             raise ValueError("world_spec is the world: no world_error_m / world_error_length_m with it")
+
+    def compass_deviation(self) -> float:
+        """The simulated compass's deviation in degrees for this flight."""
+        if self.compass_deviation_deg is not None:
+            return self.compass_deviation_deg
+        return math.degrees(compass_deviation_rad(self.profile.world_compass_bias_deg, self.seed))
 
     @property
     def sample_time_s(self) -> float:
@@ -294,6 +304,9 @@ def simulator_args(config: FlightConfig, bathy: BathymetryMap) -> list[str]:
     heading = flight_heading_deg(config, bathy)
     if heading is not None:
         args += ["--start-heading-deg", repr(heading)]
+    deviation = config.compass_deviation()
+    if deviation != 0.0:
+        args += ["--compass-deviation-deg", repr(deviation)]
     if config.world_spec is not None:
         args += ["--world", config.world_spec]
     elif config.world_error_sigma_m() > 0:

@@ -146,6 +146,18 @@ def test_compass_reads_the_true_heading_with_small_noise():
     assert abs(sum(errors) / len(errors)) < 0.01
 
 
+def test_compass_deviation_offsets_the_reading():
+    """--compass-deviation-deg: the magnetometer reads the heading plus the deviation (mean error
+    within 0.01 rad of 0.05 rad over 200 frames, as the unbiased test above), the truth does not."""
+    m = machine(seed=5, compass_deviation_rad=0.05)
+    errors = []
+    for c in range(1, 201):
+        frame = decode(m.on_command(ActuatorCommand(thrust_n=10, yaw_torque_n_m=2.0, depth_cmd_m=0), c).datagram)
+        errors.append(math.remainder(frame.mag_theta_rad - m.simulator.state.theta_rad, 2 * math.pi))
+        assert frame.truth.theta_rad == pytest.approx(m.simulator.state.theta_rad, abs=1e-6)
+    assert abs(sum(errors) / len(errors) - 0.05) < 0.01
+
+
 def test_free_running_latch_and_tick():
     m = machine()
     assert m.latch(CRUISE, 1).event is LockstepEvent.LATCHED and m.time_usec == 0  # latch never steps

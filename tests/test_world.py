@@ -322,3 +322,18 @@ def test_lauv_sim_process_refuses_a_world_that_misses_the_map(tmp_path):
     assert proc.returncode == 2 and proc.stdout == ""
     assert "argument --world:" in proc.stderr and "covers only 0.0%" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_compass_deviation_is_seeded_and_shared():
+    """lauv-sitl and lauv-reproduce draw the simulated compass's deviation from one function:
+    the same seed gives the same deviation, sigma 0 gives none, and over many seeds the draws
+    have the asked sigma (sd of 400 draws: relative error ~3.5 %; tolerance 15 %)."""
+    from sim_vehicle.world import compass_deviation_rad
+
+    assert compass_deviation_rad(1.5, 7) == compass_deviation_rad(1.5, 7)
+    assert compass_deviation_rad(1.5, 7) != compass_deviation_rad(1.5, 8)
+    assert compass_deviation_rad(0.0, 7) == 0.0
+    draws = np.array([compass_deviation_rad(1.5, s) for s in range(400)])
+    assert np.degrees(draws).std() == pytest.approx(1.5, rel=0.15)
+    with pytest.raises(ValueError, match="compass deviation"):
+        compass_deviation_rad(-1.0, 0)
