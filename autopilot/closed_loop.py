@@ -68,6 +68,7 @@ class LoopResult:
     speed_truth_uv_m_s: np.ndarray | None = None  # [K, 2] true body velocities
     sonar_valid: np.ndarray | None = None  # [K] a sonar return was in the recorded sample
     crlb_sigma_m: np.ndarray | None = None  # [K] posterior CRLB on the position error (evaluation)
+    crlb_rmse_m: float = math.nan  # the bound's RMSE over every sample of the run
 
 
 # sqrt of the chi-square(2) 95 % quantile (5.991): the reported 95 % ellipse in 2-D.

@@ -16,7 +16,7 @@ import numpy as np
 from autopilot.guidance import GuidanceOutput, GuidanceParams, WaypointFollower
 from autopilot.localizer import NavEstimate, ParticleFilter, ParticleFilterParams
 from mission.bathymetry import BathymetryMap
-from mission.flight_profile import FlightProfile
+from mission.flight_profile import TABLE1_SAMPLE_TIME_S, FlightProfile
 from mission.vehicle_interface import ActuatorCommand, SensorSample
 
 
@@ -33,8 +33,8 @@ def terrain_nav_filter_params(**overrides) -> ParticleFilterParams:
         resample_period=130,
         estimate_imu_bias=True,
         # Table 1 gyro sigma, a little above the accelerometer's, per sample at 50 Hz.
-        accel_noise_density_m_s2_rthz=0.02 * math.sqrt(0.02),
-        gyro_noise_density_rad_s_rthz=0.1 * math.sqrt(0.02),
+        accel_noise_density_m_s2_rthz=0.02 * math.sqrt(TABLE1_SAMPLE_TIME_S),
+        gyro_noise_density_rad_s_rthz=0.1 * math.sqrt(TABLE1_SAMPLE_TIME_S),
     )
     settings.update(overrides)
     return ParticleFilterParams(**settings)
@@ -63,7 +63,7 @@ def filter_params_for(profile: FlightProfile, bathymetry: BathymetryMap, **overr
         n_particles=profile.particles,
         resample_period=None,
         ess_threshold_fraction=0.5,
-        accel_noise_density_m_s2_rthz=0.002 * math.sqrt(0.02),
+        accel_noise_density_m_s2_rthz=0.002 * math.sqrt(TABLE1_SAMPLE_TIME_S),
         accel_bias_walk_m_s2_rts=1e-6,
         gyro_bias_walk_rad_s_rts=1e-6,
         sonar_sigma_m=profile.sonar_sigma_m,

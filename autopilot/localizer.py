@@ -45,6 +45,7 @@ import numpy as np
 
 from autopilot.resampling import RESAMPLING_SCHEMES, effective_sample_size, get_scheme
 from mission.bathymetry import BathymetryMap
+from mission.flight_profile import TABLE1_SAMPLE_TIME_S
 from mission.vehicle_interface import SensorSample
 
 logger = logging.getLogger(__name__)
@@ -116,8 +117,8 @@ def _wrap_angle(angle_rad):
 class ParticleFilterParams:
     """Particle-filter settings; defaults are the paper's where it gives one (M = 200, 130).
 
-    Noise figures are standard deviations. Process noise is applied once per sample (per call
-    of :meth:`ParticleFilter.predict`), whatever ``dt_s``.
+    Noise figures are standard deviations; process noise is given as densities, so that the
+    spread after a given time does not depend on the sample time.
     """
 
     n_particles: int = 200  # paper, section 5.2
@@ -138,12 +139,12 @@ class ParticleFilterParams:
     # dominates dead reckoning, and the paper's filter does not estimate it, so its particles'
     # velocities must diffuse fast enough for the sonar to select those that absorb it (0.1
     # per sample at 50 Hz; with 0.02 the cloud drifted with the bias in 24 of 24 trials).
-    accel_noise_density_m_s2_rthz: float = 0.1 * math.sqrt(0.02)
+    accel_noise_density_m_s2_rthz: float = 0.1 * math.sqrt(TABLE1_SAMPLE_TIME_S)
     # Twice the gyroscope's Table 1 sigma (0.1 rad/s per sample at 50 Hz): the heading must also
     # absorb the unmodelled gyro bias and the heading/sway ambiguity.
-    gyro_noise_density_rad_s_rthz: float = 0.2 * math.sqrt(0.02)
+    gyro_noise_density_rad_s_rthz: float = 0.2 * math.sqrt(TABLE1_SAMPLE_TIME_S)
     # Random walk of position: unmodelled motion (currents, slip); 0.02 m per sample at 50 Hz.
-    position_noise_density_m_rthz: float = 0.02 / math.sqrt(0.02)
+    position_noise_density_m_rthz: float = 0.02 / math.sqrt(TABLE1_SAMPLE_TIME_S)
     # Measurement (eqs. 3, 13). The sonar's own noise; larger than Table 1's 0.2 m by default
     # because the paper's filter has no map-error model: sigma_w must then absorb the bilinear-
     # interpolation error of the map, its survey error and the footprint on a slope (MBARI TRN
@@ -215,14 +216,14 @@ class ParticleFilterParams:
     init_sigma_gyro_bias_rad_s: float = 0.015
     # Bias instability as random walks of the biases (densities, per sqrt(s)): 2e-5 per sample
     # at 50 Hz.
-    accel_bias_walk_m_s2_rts: float = 2e-5 / math.sqrt(0.02)
-    gyro_bias_walk_rad_s_rts: float = 2e-5 / math.sqrt(0.02)
+    accel_bias_walk_m_s2_rts: float = 2e-5 / math.sqrt(TABLE1_SAMPLE_TIME_S)
+    gyro_bias_walk_rad_s_rts: float = 2e-5 / math.sqrt(TABLE1_SAMPLE_TIME_S)
     # Divergence test (Bar-Shalom, Li, Kirubarajan, ch. 5): the normalised innovation squared of
     # each ping, e = nu^2 / S (nu = measured minus the cloud's mean predicted range, S = the
-    # ping's untempered variance + the cloud's variance of the predicted range), averaged over
-    # the last nis_window_s seconds; the filter is flagged "diverged" when the mean exceeds the
-    # chi-square quantile nis_quantile with as many degrees of freedom as independent map
-    # patches in the window (>= 1). 0 = off.
+    # ping's marginal variance sonar^2 + map^2 + the cloud's variance of the predicted range),
+    # averaged over the last nis_window_s seconds; the filter is flagged "diverged" when the mean
+    # exceeds the chi-square quantile nis_quantile with as many degrees of freedom as independent
+    # map patches in the window (>= 1; every ping without a map-error length). 0 = off.
     nis_window_s: float = 5.0
     nis_quantile: float = 0.99
     # A stricter level for ACTING on a divergence (re-spreading the cloud or surfacing, which
@@ -734,12 +735,12 @@ class ParticleFilter:
         Measurement z = m(x) + b(x) - depth + n: the map's error b where the particle is, plus
         the sonar's white noise n (sigma_s, and the footprint on a slope: (slope * footprint)^2).
         Without a correlation length b is white too and simply adds map_sigma^2. With one, b is
-        a Gauss-Markov process along the track (correlation exp(-s / L) over the distance s
-        flown), so pings over the same error patch are one piece of evidence, not many, and the
-        filter keeps each particle's estimate of b (a scalar Kalman filter per particle): the
-        prior variance P is the same for every particle (it depends only on the distance
-        flown), so P, the gain and the likelihood's variance P + sigma_s^2 are scalars, and only
-        the means differ. This is the Rao-Blackwellised map-error state; MBARI's TRN instead
+        a smooth Gauss-Markov process along the track (:meth:`_map_error_transition`), so pings
+        over the same error patch are one piece of evidence, not many, and every particle keeps
+        its own estimate of (b, db/ds) (a Kalman filter per particle): their prior covariance is
+        the same for every particle (it depends only on the distance flown), so the covariance,
+        the gain and the likelihood's variance P_b + sigma_s^2 are shared, and only the means
+        differ. This is the Rao-Blackwellised map-error state; MBARI's TRN instead
         adds a fixed map variance to every ping (Meduna, Rock, McEwen 2008), which treats
         consecutive pings over the same error as independent and makes the filter overconfident.
         """
@@ -803,7 +804,6 @@ class ParticleFilter:
         p = self._params
         if p.nis_window_s <= 0:
             return
-        m = self.n_particles
         idx = self._nis_idx
         self._normalise_log_w()
         self._wcache = None
@@ -828,7 +828,6 @@ class ParticleFilter:
         horizon = self._t_nis_s - p.nis_window_s
         while self._nis and self._nis[0][0] < horizon:
             self._nis.popleft()
-        del m
 
     def nis_status(self, quantile: float | None = None) -> tuple[float, float, int]:
         """(window mean of the NIS, its threshold at ``quantile`` (default nis_quantile), pings in
@@ -840,9 +839,8 @@ class ParticleFilter:
             return math.nan, math.inf, n
         vals = np.fromiter((e for _, e, _ in self._nis), float, n)
         mean = float(vals.mean())
-        span_m = self._nis[-1][2] - self._nis[0][2]
-        dof = 1
         if p.map_error_length_m > 0:
+            span_m = self._nis[-1][2] - self._nis[0][2]
             dof = max(1, int(span_m / p.map_error_length_m))
         else:
             dof = n
@@ -912,7 +910,7 @@ class ParticleFilter:
             offset_m=depth_m,
             sonar_m=sonar_m,
             half_inv_var=0.5 / self._ping_var_m2[0],
-            map_error=(self._mb_row, *self._mb_step),
+            map_error=(self._mb_row, *self._mb_step) if self._mb_row >= 0 else None,
             floor=p.log_likelihood_floor,
         )
         if update:
@@ -1015,8 +1013,9 @@ class ParticleFilter:
         re-initialises with :meth:`reset` (it owns the map's georeference and the policy).
         """
         self._dt_since_ping_s += dt_s
-        if self._params.map_error_length_m > 0 or self._params.nis_window_s > 0:
-            # Distance flown by the cloud's (unweighted) mean speed: counts independent map patches.
+        if self._params.map_error_length_m > 0:
+            # Distance flown by the cloud's (unweighted) mean speed: the map-error state's
+            # decorrelation and the NIS test's count of independent map patches.
             self._distance_m += dt_s * math.hypot(float(self._x[U].mean()), float(self._x[V].mean()))
         if self._kernels is not None and math.isfinite(sample.sonar_range_m) and math.isfinite(sample.depth_m):
             self._check_predict_inputs(sample.accel_u_m_s2, sample.accel_v_m_s2, sample.gyro_r_rad_s, dt_s)
@@ -1071,13 +1070,12 @@ class ParticleFilter:
         sums, central = self._kernels.estimate_moments(self._x, w)
         d = self._dim
         total = sums[0]
-        imu_bias = self._has_imu_bias
         mean = sums[2 : 2 + d] / total
         theta = math.atan2(float(sums[2 + d]), float(sums[3 + d]))
         var_e, cov_en, var_n, dtheta2 = central(float(mean[EAST]), float(mean[NORTH]), theta) / total
         ess = float(total * total / sums[1])
         biases = {}
-        if imu_bias:
+        if self._has_imu_bias:
             biases = dict(
                 accel_bias_u_m_s2=float(mean[BIAS_AU]),
                 accel_bias_v_m_s2=float(mean[BIAS_AV]),

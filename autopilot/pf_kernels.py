@@ -503,9 +503,6 @@ def _step_chunk(lo, hi, x, log_w, key, pairs, bias, predict, update, updated, dt
     return _max(log_w, lo, hi) if update else 0.0
 
 
-_NO_MAP_ERROR = np.zeros(6)
-
-
 def fused_step(x, log_w, key, *, bias, predict, update, updated, dt, readings, sigmas, depth,
                geometry, shift, offset_m, sonar_m, half_inv_var, floor, map_error=None):
     """One predict and/or update over all particles; returns the new maximum log-weight.
@@ -528,7 +525,8 @@ def fused_step(x, log_w, key, *, bias, predict, update, updated, dt, readings, s
         depth, rows, cols, float(east0), float(north0), float(cell),
         float(shift), float(offset_m), float(sonar_m), float(half_inv_var), float(floor),
         -1 if map_error is None else int(map_error[0]),
-        _NO_MAP_ERROR if map_error is None else np.concatenate(
+        # Same dtype either way: one compiled specialisation of the kernel per particle dtype.
+        np.zeros(6, x.dtype) if map_error is None else np.concatenate(
             [np.ravel(map_error[1]), np.ravel(map_error[2])]).astype(x.dtype),
     )
     return max(maxima)

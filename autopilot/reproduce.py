@@ -42,10 +42,10 @@ from autopilot.planner import PlannedRoute, PlannerParams, plan_route, plan_shor
 from mission import builtin_maps
 from mission.bathymetry import MapError
 from mission.cli_types import non_negative, positive
-from mission.flight_profile import imu_noise_scale, profile_for
+from mission.flight_profile import profile_for
 from mission.maps import load_map
 from sim_vehicle.lockstep import seed_streams
-from sim_vehicle.sensors import CompassParams, ImuNoise, SonarParams
+from sim_vehicle.sensors import CompassParams, ImuNoise, SonarParams, table1_imu
 from sim_vehicle.world import WorldParams, compass_deviation_rad, load_world, make_world
 
 log = logging.getLogger(__name__)
@@ -120,7 +120,7 @@ def harbour_scenarios(map_path: Path) -> list[Scenario]:
         world_error_length_m=profile.world_error_length_m(bathy),
         compass=profile.compass_sigma_deg > 0,
         compass_bias_sigma_deg=profile.world_compass_bias_deg,
-        imu=_table1_imu(profile.dt_s),
+        imu=table1_imu(profile.dt_s),
         filter=filter_params_for(profile, bathy),
         description=f"paper Figs. 6-7 on the Leixoes harbour survey {map_path.name}: depth 2 m, world error {profile.world_error_m} m",
     )
@@ -131,12 +131,6 @@ def harbour_scenarios(map_path: Path) -> list[Scenario]:
     scenarios.append(replace(base, name="harbour-dead-reckoning-imu-only", planner="dead-reckoning",
                              compass=False, filter=imu_only))
     return scenarios
-
-
-def _table1_imu(dt_s: float) -> ImuNoise:
-    """Table 1 per-sample sigmas read at 50 Hz, scaled for dt_s (mission.flight_profile)."""
-    k = imu_noise_scale(dt_s)
-    return ImuNoise(accel_sigma_m_s2=0.001 * k, gyro_sigma_rad_s=0.1 * k)
 
 
 def default_scenarios(harbour_map: Path | None = DEFAULT_HARBOUR_MAP) -> list[Scenario]:
@@ -167,7 +161,7 @@ def default_scenarios(harbour_map: Path | None = DEFAULT_HARBOUR_MAP) -> list[Sc
         # smaller by sqrt(0.02 / 1) = 0.14 (an IMU averages its internal samples), for the
         # sensors and for the filter's process noise alike. Biases do not scale.
         dt_s=1.0,
-        imu=_table1_imu(1.0),
+        imu=table1_imu(1.0),
         filter=terrain_nav_filter_params(),  # densities: the same figures at any sample time
         time_budget_factor=2.0,
         calibration_s=60.0,
@@ -208,11 +202,11 @@ def plan_for(scenario: Scenario) -> PlannedRoute:
     )
 
 
-def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, LoopResult, float]:
+def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, LoopResult]:
     scenario, waypoints, route_length_m, seed = args
     bathy = load_map(scenario.map_name)
     expected_s = route_length_m / scenario.cruise_speed_m_s
-    decimate = max(1, int(round(1.0 / scenario.dt_s))) if scenario.dt_s < 1.0 else 1
+    decimate = max(1, int(round(1.0 / scenario.dt_s)))  # ~1 Hz kept for the figures
     # Dead reckoning: the same autopilot whose sonar never returns (it predicts only).
     sonar = SonarParams(max_range_m=scenario.sonar_max_range_m,
                         dropout_probability=1.0 if scenario.planner == "dead-reckoning" else 0.0)
@@ -224,7 +218,8 @@ def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, 
         sonar=sonar,
         imu=scenario.imu,
         calibration_s=scenario.calibration_s,
-        compass=CompassParams(bias_rad=compass_bias_rad(scenario, seed)),
+        # The simulated compass's deviation for this seed, drawn as lauv-sitl draws it.
+        compass=CompassParams(bias_rad=compass_deviation_rad(scenario.compass_bias_sigma_deg, seed)),
     )
     world = None
     if scenario.world_file is not None:
@@ -268,14 +263,9 @@ def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, 
         time_s=result.time_s[keep], truth_en_m=result.truth_en_m[keep], estimate_en_m=result.estimate_en_m[keep],
         spread_m=result.spread_m[keep], covariance_en_m2=result.covariance_en_m2[keep], localised=result.localised[keep],
         heading_truth_rad=result.heading_truth_rad[keep], speed_truth_uv_m_s=result.speed_truth_uv_m_s[keep],
-        sonar_valid=result.sonar_valid[keep], crlb_sigma_m=crlb.position_sigma_m[keep],
+        sonar_valid=result.sonar_valid[keep], crlb_sigma_m=crlb.position_sigma_m[keep], crlb_rmse_m=crlb.rmse_m,
     )
-    return scenario.name, seed, result, crlb.rmse_m
-
-
-def compass_bias_rad(scenario: Scenario, seed: int) -> float:
-    """The simulated compass's constant deviation for this seed (as lauv-sitl draws it)."""
-    return compass_deviation_rad(scenario.compass_bias_sigma_deg, seed)
+    return scenario.name, seed, result
 
 
 def crlb_params(scenario: Scenario) -> CrlbParams:
@@ -302,7 +292,7 @@ def crlb_params(scenario: Scenario) -> CrlbParams:
     )
 
 
-def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult], crlb_rmse_m: list[float] | None = None) -> dict:
+def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult]) -> dict:
     # Reached: the true vehicle came within goal_radius_m of the goal (the autopilot stops on
     # its *estimate*, so the true final position also carries the estimate's error).
     reached = [(not r.grounded) and r.closest_to_goal_m <= scenario.goal_radius_m for r in results]
@@ -325,8 +315,8 @@ def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult]
         "localised_fraction": float(np.mean([r.localised.mean() for r in results])),
         "consistency": float(np.mean([r.consistency for r in results])),
         "consistency_min": float(np.min([r.consistency for r in results])),
-        "crlb_rmse_m": float(np.mean(crlb_rmse_m)) if crlb_rmse_m else math.nan,
-        "crlb_rmse_median_m": float(np.median(crlb_rmse_m)) if crlb_rmse_m else math.nan,
+        "crlb_rmse_m": float(np.mean([r.crlb_rmse_m for r in results])),
+        "crlb_rmse_median_m": float(np.median([r.crlb_rmse_m for r in results])),
         "final_error_median_m": float(np.median([r.final_error_m for r in results])),
         "world_error_m": scenario.world_error_m,
         "settings": {
@@ -356,27 +346,24 @@ def run(
     routes = {s.name: plan_for(s) for s in scenarios}
     jobs = [(s, routes[s.name].waypoints_en_m, routes[s.name].length_m, seed) for s in scenarios for seed in range(seeds)]
     by_scenario: dict[str, dict[int, LoopResult]] = {s.name: {} for s in scenarios}
-    bounds: dict[str, dict[int, float]] = {s.name: {} for s in scenarios}
     t0 = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="runs", unit="run", disable=not progress, file=sys.stderr)
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for name, seed, res, bound in pool.map(_run_seed, jobs, chunksize=1):
+            for name, seed, res in pool.map(_run_seed, jobs, chunksize=1):
                 by_scenario[name][seed] = res
-                bounds[name][seed] = bound
                 bar.update()
     else:
         for job in jobs:
-            name, seed, res, bound = _run_seed(job)
+            name, seed, res = _run_seed(job)
             by_scenario[name][seed] = res
-            bounds[name][seed] = bound
             bar.update()
     bar.close()
     wall_s = time.perf_counter() - t0
     rows = []
     for s in scenarios:
         results = [by_scenario[s.name][k] for k in sorted(by_scenario[s.name])]
-        rows.append(summarise(s, routes[s.name], results, [bounds[s.name][k] for k in sorted(bounds[s.name])]))
+        rows.append(summarise(s, routes[s.name], results))
     (out_dir / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     table = markdown_table(rows)
     (out_dir / "results.md").write_text(

@@ -15,8 +15,8 @@ Kinds:
 
 Noise scaling. The paper's Table 1 sigmas are read as per-sample values at 50 Hz (the toy's
 rate, where the paper's numbers reproduce). The same sensor sampled every ``dt_s`` has per-sample
-sigmas scaled by sqrt(0.02 / dt_s) (an IMU averages its internal samples), which is what
-:meth:`FlightProfile.imu_noise_scale` gives and what ``lauv-sim`` applies for its ``--dt``.
+sigmas scaled by sqrt(0.02 / dt_s) (an IMU averages its internal samples): :func:`imu_noise_scale`,
+which ``sim_vehicle.sensors.table1_imu`` applies for ``lauv-sim --dt`` and ``lauv-reproduce``.
 Biases do not scale.
 """
 
@@ -46,7 +46,7 @@ class FlightProfile:
     dt_s: float  # simulator and filter sample time
     calibration_s: float  # rest alignment of the IMU biases before the run
     cruise_speed_m_s: float
-    lookahead_m: float  # LOS guidance; None-like values are given per map below
+    lookahead_m: float  # LOS guidance
     acceptance_radius_m: float
     goal_radius_m: float  # the truth must come this close to the goal for a run to count as reached
     sonar_max_range_m: float
@@ -63,9 +63,6 @@ class FlightProfile:
     compass_sigma_deg: float  # 0 = the paper's IMU-only prediction
     compass_bias_sigma_deg: float  # the filter's prior on the compass's constant deviation
     sonar_sigma_m: float
-
-    def imu_noise_scale(self) -> float:
-        return imu_noise_scale(self.dt_s)
 
     def world_error_length_m(self, bathymetry: BathymetryMap) -> float:
         return self.world_error_length_cells * bathymetry.cell_m

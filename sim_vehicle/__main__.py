@@ -37,11 +37,11 @@ from mission.cli_types import (
 )
 from mission.bathymetry import BathymetryMap, MapError
 from mission.builtin_maps import SALISH_START_EN_M, TOY_START_EN_M
-from mission.flight_profile import TABLE1_SAMPLE_TIME_S, imu_noise_scale
+from mission.flight_profile import TABLE1_SAMPLE_TIME_S
 from mission.maps import BUILTIN_MAPS, load_map
 from sim_vehicle.dynamics import LauvParams, LauvState
 from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig, seed_streams
-from sim_vehicle.sensors import ImuNoise, SonarParams
+from sim_vehicle.sensors import ImuNoise, SonarParams, table1_imu
 from sim_vehicle.server import BoundServer, Mode, ServerConfig, is_loopback_host, serve
 from sim_vehicle.world import WorldParams, load_world, make_world, world_difference_m
 
@@ -208,7 +208,7 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         sonar = SonarParams(dropout_probability=a.sonar_dropout, max_range_m=a.sonar_max_range)
     except ValueError as exc:
         parser.error(f"argument --sonar-max-range: {exc}")
-    imu = imu_noise_for(a.dt / 1e6, extra_accel_bias_m_s2=a.imu_accel_bias, extra_gyro_bias_rad_s=a.imu_gyro_bias)
+    imu = table1_imu(a.dt / 1e6, extra_accel_bias_m_s2=a.imu_accel_bias, extra_gyro_bias_rad_s=a.imu_gyro_bias)
     max_depth_m = LauvParams().max_depth_m
     if a.start_depth > max_depth_m:
         parser.error(f"argument --start-depth: must be <= {max_depth_m:g} m (the LAUV rating), got {a.start_depth:g}")
@@ -247,24 +247,6 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         world_spec=a.world,
         server=server,
         log_level=a.log_level,
-    )
-
-
-def imu_noise_for(dt_s: float, **extra_biases: float) -> ImuNoise:
-    """Table 1's IMU sampled every ``dt_s``: per-sample sigmas x imu_noise_scale(dt_s).
-
-    The paper's sigmas are per sample at 50 Hz (mission.flight_profile); an IMU sampled slower
-    averages more internal samples into each reading, so its per-sample noise is smaller and its
-    noise density (what the autopilot's filter models) stays the same. Biases do not average out.
-    """
-    table1 = ImuNoise()
-    scale = imu_noise_scale(dt_s)
-    return ImuNoise(
-        accel_bias_m_s2=table1.accel_bias_m_s2,
-        accel_sigma_m_s2=table1.accel_sigma_m_s2 * scale,
-        gyro_bias_rad_s=table1.gyro_bias_rad_s,
-        gyro_sigma_rad_s=table1.gyro_sigma_rad_s * scale,
-        **extra_biases,
     )
 
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from mission.bathymetry import BathymetryMap
+from mission.flight_profile import imu_noise_scale
 from mission.vehicle_interface import GpsFix
 
 
@@ -130,6 +131,25 @@ def compass_theta_rad(theta_rad: float, params: CompassParams, rng: np.random.Ge
     """Heading from east, counter-clockwise, wrapped to [-pi, pi). One draw."""
     value = theta_rad + params.bias_rad + params.sigma_rad * float(rng.standard_normal())
     return math.remainder(value, 2.0 * math.pi)
+
+
+def table1_imu(dt_s: float, **extra_biases: float) -> ImuNoise:
+    """Table 1's IMU sampled every ``dt_s``: per-sample sigmas x imu_noise_scale(dt_s).
+
+    Table 1 is read as per-sample sigmas at 50 Hz (mission.flight_profile); an IMU sampled more
+    slowly averages more internal samples into each reading, so its per-sample noise is smaller
+    and its noise density (what the autopilot's filter models) stays the same. Biases do not
+    average out. ``extra_biases``: ImuNoise's extra_* fault biases.
+    """
+    table1 = ImuNoise()
+    scale = imu_noise_scale(dt_s)
+    return ImuNoise(
+        accel_bias_m_s2=table1.accel_bias_m_s2,
+        accel_sigma_m_s2=table1.accel_sigma_m_s2 * scale,
+        gyro_bias_rad_s=table1.gyro_bias_rad_s,
+        gyro_sigma_rad_s=table1.gyro_sigma_rad_s * scale,
+        **extra_biases,
+    )
 
 
 def imu_reading(

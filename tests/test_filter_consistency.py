@@ -95,9 +95,9 @@ def _world(bathymetry, sigma_m, length_m, seed):
 @pytest.mark.parametrize("backend", ["numpy", "fast"])
 def test_map_error_state_keeps_the_filter_consistent_over_a_wrong_map(backend):
     """World = map + a 0.4 m error field (correlation 10 m). A filter that assumes a perfect map
-    is overconfident (its 95 % ellipse misses the truth most of the time, measured 0.3-0.6 here);
-    with the map-error state it covers the truth (>= 0.85 of the samples over 6 seeds; a
-    consistent filter scores 0.95, and the window is short)."""
+    is overconfident (its 95 % ellipse holds the truth on 0.03-0.19 of the samples, mean 0.09,
+    measured with the numpy backend); with the map-error state it covers the truth (measured
+    1.00 on every seed; required >= 0.85 over 6 seeds, where a consistent filter scores 0.95)."""
     base = dict(n_particles=3000, init_sigma_east_m=2.0, init_sigma_north_m=2.0, init_sigma_theta_rad=0.0,
                 gyro_noise_density_rad_s_rthz=0.0, accel_noise_density_m_s2_rthz=0.005,
                 position_noise_density_m_rthz=0.05, resample_period=None, ess_threshold_fraction=0.5,

@@ -130,7 +130,7 @@ class Divergence:
     """A divergence episode: from the first failed test until the filter is localised again."""
 
     start_s: float  # simulation time it was detected
-    reason: str  # "innovation test failed (NIS 12.3 > 1.2)" or the ESS collapse
+    reason: str  # "innovation test failed (NIS 12.3 > 6.6)"
     spread_before_m: float  # the spread the filter reported when it was last localised
     respreads: int = 0  # re-spreads in this episode (FS_NAV_ACTION 0)
     surfacing: bool = False  # FS_NAV_ACTION 1 asked the service to surface
@@ -591,7 +591,7 @@ class Navigator:
             mean, threshold, _ = pf.nis_status()
             reason = f"innovation test failed (NIS {mean:.1f} > {threshold:.1f})"
             before = self._spread_before_m if math.isfinite(self._spread_before_m) else est.spread_m
-            self._divergence = Divergence(start_s=time_s, reason=reason, spread_before_m=before, surfacing=False)
+            self._divergence = Divergence(start_s=time_s, reason=reason, spread_before_m=before)
             log.error("navigation diverged at %.1f s: %s", time_s, reason)
             self._notices.append((mavlink.MAV_SEVERITY_CRITICAL, f"Navigation diverged: {reason}"))
         # Flagged at the filter's nis_quantile (health, notice); acted on only once the test
@@ -610,7 +610,6 @@ class Navigator:
         # inconsistent is not reset every frame.
         if time_s - self._last_respread_s < float(values["FS_NAV_RESPREAD"]):
             return False
-        ep = self._divergence
         sigma_m = max(RESPREAD_SPREAD_FACTOR * ep.spread_before_m, RESPREAD_MIN_CELLS * self._map.cell_m)
         pf.respread(sigma_m, sigma_theta_rad=RESPREAD_THETA_SIGMA_RAD)
         self._estimate_cache = None
