@@ -15,6 +15,7 @@ import numpy as np
 
 from autopilot.guidance import GuidanceOutput, GuidanceParams, WaypointFollower
 from autopilot.localizer import NavEstimate, ParticleFilter, ParticleFilterParams
+from autopilot.planner import PlannerParams
 from mission.bathymetry import BathymetryMap
 from mission.flight_profile import TABLE1_SAMPLE_TIME_S, FlightProfile
 from mission.vehicle_interface import ActuatorCommand, SensorSample
@@ -78,6 +79,25 @@ def filter_params_for(profile: FlightProfile, bathymetry: BathymetryMap, **overr
     )
     settings.update(overrides)
     return terrain_nav_filter_params(**settings)
+
+
+def planner_params_for(profile: FlightProfile, filter_params: ParticleFilterParams, **overrides) -> PlannerParams:
+    """The planner the autopilot plans with on a map of this profile's kind: the paper's MDP
+    weights, the profile's payoff and hazard margins, and the filter's own noise figures (so the
+    information payoff is in the units of the filter's accuracy)."""
+    settings = dict(
+        payoff=profile.planner_payoff,
+        terrain_quantile=profile.terrain_quantile,
+        information_sigma_m=profile.information_sigma_m,
+        sonar_sigma_m=filter_params.sonar_sigma_m,
+        map_sigma_m=filter_params.map_sigma_m,
+        map_error_length_m=filter_params.map_error_length_m,
+        ping_spacing_m=profile.cruise_speed_m_s * profile.dt_s,
+        hazard_margin_m=profile.hazard_margin_m,
+        hazard_soft_m=profile.hazard_soft_m,
+    )
+    settings.update(overrides)
+    return PlannerParams(**settings)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -60,8 +60,10 @@ from typing import Literal
 
 import numpy as np
 from scipy.sparse import csr_matrix
+from scipy import ndimage
 from scipy.sparse.csgraph import dijkstra
 
+from autopilot import route_costs
 from mission.bathymetry import BathymetryMap
 
 logger = logging.getLogger(__name__)
@@ -72,6 +74,7 @@ logger = logging.getLogger(__name__)
 # iteration otherwise.
 AUTO_SWEEP_MIN_CELLS = 200_000
 _SOLVERS = ("auto", "sweep", "dijkstra", "value_iteration")
+PAYOFFS = ("threshold", "information")
 
 # The 8 moves of eq. 8 as (d_row, d_col) = (d_north, d_east), in the paper's order
 # N, S, W, E, NW, NE, SE, SW; ties in the policy are broken in this order.
@@ -112,6 +115,24 @@ class PlannerParams:
     # "dijkstra": exact, gamma = 1 only; "value_iteration": the paper's synchronous sweeps;
     # "auto": see AUTO_SWEEP_MIN_CELLS.
     solver: Literal["auto", "sweep", "dijkstra", "value_iteration"] = "auto"
+    # The terrain payoff (autopilot.route_costs): "threshold" is Algorithm 1 (M_I > alpha) with
+    # M_I normalised by terrain_quantile of the traversable cells' slopes (1.0 = the paper's
+    # peak); "information" is the Fisher information of a cell's crossing over the sonar and map
+    # variances, counted one half at information_sigma_m (alpha and terrain_quantile unused).
+    payoff: Literal["threshold", "information"] = "threshold"
+    terrain_quantile: float = 1.0
+    information_sigma_m: float = 1.0
+    sonar_sigma_m: float = 0.5  # the filter's figures, so the payoff is in its units
+    map_sigma_m: float = 0.0
+    map_error_length_m: float = 0.0
+    ping_spacing_m: float = 0.03  # cruise speed x sonar period (1.5 m/s at 50 Hz)
+    # Hazard margins (both planners): no cell nearer than hazard_margin_m to a non-traversable
+    # cell is entered (a start or goal inside it is left the steepest way out); a soft cost per
+    # move, hazard_soft_cost at the margin falling to 0 over hazard_soft_m, keeps routes off
+    # walls where that is cheap.
+    hazard_margin_m: float = 0.0
+    hazard_soft_m: float = 0.0
+    hazard_soft_cost: float = 0.5
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ValueError:
@@ -143,6 +164,16 @@ class PlannerParams:
             raise bad("allow_corner_cutting", "a bool")
         if not real("simplify_tolerance_cells") >= 0.0:  # also rejects NaN; inf = line of sight
             raise bad("simplify_tolerance_cells", ">= 0")
+        if self.payoff not in PAYOFFS:
+            raise bad("payoff", f"one of {list(PAYOFFS)}")
+        if not 0.0 < real("terrain_quantile") <= 1.0:
+            raise bad("terrain_quantile", "in (0, 1]")
+        for name in ("information_sigma_m", "sonar_sigma_m", "ping_spacing_m"):
+            if not (math.isfinite(real(name)) and getattr(self, name) > 0.0):
+                raise bad(name, "a finite number > 0")
+        for name in ("map_sigma_m", "map_error_length_m", "hazard_margin_m", "hazard_soft_m", "hazard_soft_cost"):
+            if not (math.isfinite(real(name)) and getattr(self, name) >= 0.0):
+                raise bad(name, "a finite number >= 0")
         if self.solver not in _SOLVERS:
             raise bad("solver", f"one of {list(_SOLVERS)}")
         if self.solver == "dijkstra" and self.gamma != 1.0:
@@ -158,6 +189,12 @@ class PlannedRoute:
     length_m: float  # along the cell route
     planner: Literal["localization-aware", "shortest"]
     values: np.ndarray | None  # V over the grid, or None
+    # The nearest the cell route comes to a hazard (m, route_costs.hazard_distance_m: shallow
+    # water, land, no data, the map's edge).
+    min_hazard_distance_m: float = math.inf
+    # A recovery route's detour point (plan_recovery_route): the informative terrain it goes over
+    # before the goal; None for a direct route.
+    via_en_m: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -167,15 +204,39 @@ class ValueIterationResult:
 
 
 # --- problem set-up -----------------------------------------------------------------------------
-def payoff_grid(terrain_variation: np.ndarray, goal_rc: tuple[int, int], params: PlannerParams) -> np.ndarray:
-    """Algorithm 1: λ_G at the goal, M_I − λ_c where M_I > α, −λ_c elsewhere."""
+def terrain_measure(bathymetry: BathymetryMap, traversable: np.ndarray, params: PlannerParams) -> np.ndarray:
+    """The terrain's worth M in [0, 1] per cell for ``params.payoff`` (:mod:`autopilot.route_costs`)."""
+    if params.payoff == "threshold":
+        if params.terrain_quantile == 1.0:
+            return bathymetry.terrain_variation  # the paper's eq. 4 exactly (the map's peak)
+        return route_costs.threshold_terrain_measure(bathymetry.terrain_slope, traversable, params.terrain_quantile)
+    return route_costs.information_payoff(cell_information_per_m2(bathymetry, params), params.information_sigma_m)
+
+
+def payoff_grid(
+    terrain_variation: np.ndarray,
+    goal_rc: tuple[int, int],
+    params: PlannerParams,
+    *,
+    extra_cost: np.ndarray | None = None,
+) -> np.ndarray:
+    """Algorithm 1: λ_G at the goal, M_I − λ_c where M_I > α, −λ_c elsewhere.
+
+    With ``params.payoff == "information"`` there is no threshold: ``M − λ_c`` everywhere.
+    ``extra_cost`` (e.g. the hazard soft cost, >= 0) is subtracted off the goal.
+    """
     mi = np.asarray(terrain_variation, dtype=np.float64)
     if mi.ndim != 2:
         raise ValueError(f"terrain_variation must be 2-D, got shape {mi.shape}")
     if not (np.isfinite(mi).all() and mi.min() >= 0.0 and mi.max() <= 1.0):
         raise ValueError("terrain_variation must be finite and within [0, 1] (eq. 4, normalised)")
     goal = _check_cell(goal_rc, mi.shape, "goal_rc")
-    payoff = np.where(mi > params.alpha, mi - params.lambda_cost, -params.lambda_cost)
+    if params.payoff == "information":
+        payoff = mi - params.lambda_cost
+    else:
+        payoff = np.where(mi > params.alpha, mi - params.lambda_cost, -params.lambda_cost)
+    if extra_cost is not None:
+        payoff = payoff - np.asarray(extra_cost, dtype=np.float64)
     payoff[goal] = params.lambda_goal
     return payoff
 
@@ -613,6 +674,36 @@ def discount_horizon_moves(params: PlannerParams, best_payoff: float) -> float:
     return math.log(ratio) / math.log(gamma)
 
 
+def _hazards(bathymetry: BathymetryMap, vehicle_depth_m: float, params: PlannerParams) -> tuple[np.ndarray, np.ndarray]:
+    """(cells deep enough, their distance to the nearest hazard in m)."""
+    if not (math.isfinite(vehicle_depth_m) and vehicle_depth_m >= 0.0):
+        raise PlanningError(f"vehicle_depth_m must be a finite depth >= 0 (positive down), got {vehicle_depth_m!r}")
+    deep_enough = bathymetry.traversable(vehicle_depth_m + params.clearance_m)
+    return deep_enough, route_costs.hazard_distance_m(deep_enough, bathymetry.cell_m)
+
+
+def _keep_margin(deep_enough: np.ndarray, hazard_m: np.ndarray, margin_m: float, ends) -> np.ndarray:
+    """The cells a route may enter: ``margin_m`` from every hazard, plus the way out of a start
+    (or into a goal) that lies inside the margin (:func:`route_costs.escape_cells`)."""
+    if margin_m <= 0.0:
+        return deep_enough
+    allowed = route_costs.margin_traversable(deep_enough, hazard_m, margin_m)
+    for en, cell, what in ends:
+        if allowed[cell]:
+            continue
+        way = route_costs.escape_cells(deep_enough, hazard_m, cell, margin_m)
+        if way is None:
+            raise PlanningError(
+                f"{what} {_fmt_en(en)} is {hazard_m[cell]:.1f} m from the nearest hazard, inside the hazard "
+                f"margin of {margin_m:g} m, in water too narrow to get {margin_m:g} m clear (lower the margin)"
+            )
+        logger.info("%s %s is %.1f m from a hazard (margin %g m): %d cells to clear it",
+                    what, _fmt_en(en), hazard_m[cell], margin_m, len(way) - 1)
+        rows, cols = zip(*way)
+        allowed[list(rows), list(cols)] = True
+    return allowed
+
+
 def _plan(
     bathymetry: BathymetryMap,
     start_en_m,
@@ -621,14 +712,16 @@ def _plan(
     params: PlannerParams,
     planner: Literal["localization-aware", "shortest"],
 ) -> PlannedRoute:
-    if not (math.isfinite(vehicle_depth_m) and vehicle_depth_m >= 0.0):
-        raise PlanningError(f"vehicle_depth_m must be a finite depth >= 0 (positive down), got {vehicle_depth_m!r}")
-    traversable = bathymetry.traversable(vehicle_depth_m + params.clearance_m)
-    start_en, start = _snap(bathymetry, traversable, start_en_m, "start", vehicle_depth_m, params.clearance_m)
-    goal_en, goal = _snap(bathymetry, traversable, goal_en_m, "goal", vehicle_depth_m, params.clearance_m)
+    deep_enough, hazard_m = _hazards(bathymetry, vehicle_depth_m, params)
+    start_en, start = _snap(bathymetry, deep_enough, start_en_m, "start", vehicle_depth_m, params.clearance_m)
+    goal_en, goal = _snap(bathymetry, deep_enough, goal_en_m, "goal", vehicle_depth_m, params.clearance_m)
+    traversable = _keep_margin(deep_enough, hazard_m, params.hazard_margin_m, ((start_en, start, "start"), (goal_en, goal, "goal")))
+    soft_cost = route_costs.hazard_soft_cost(
+        hazard_m, margin_m=params.hazard_margin_m, soft_width_m=params.hazard_soft_m, soft_cost=params.hazard_soft_cost
+    )
 
     if planner == "localization-aware":
-        payoff = payoff_grid(bathymetry.terrain_variation, goal, params)
+        payoff = payoff_grid(terrain_measure(bathymetry, deep_enough, params), goal, params, extra_cost=soft_cost)
         if params.gamma < 1.0:
             # Refuse up front what the discounted problem cannot do, instead of solving it and
             # finding a policy that circles (or a cycle in hill climbing) afterwards.
@@ -648,7 +741,7 @@ def _plan(
         tolerance_cells = params.simplify_tolerance_cells
     else:
         # Terrain ignored: cost ||δ|| per move, solved exactly so the route is a shortest path.
-        payoff = np.zeros(bathymetry.shape)
+        payoff = -soft_cost
         payoff[goal] = params.lambda_goal
         shortest = replace(params, gamma=1.0, solver="auto" if params.solver == "value_iteration" else params.solver)
         values = solve_values(payoff, traversable, goal, shortest)
@@ -657,6 +750,7 @@ def _plan(
         raise PlanningError(
             f"no route from {_fmt_en(start_en)} to {_fmt_en(goal_en)}: goal unreachable at vehicle depth "
             f"{vehicle_depth_m:.1f} m + clearance {params.clearance_m:.1f} m"
+            + (f", keeping {params.hazard_margin_m:g} m from hazards (the hazard margin)" if params.hazard_margin_m > 0 else "")
         )
     if _numba_available() and traversable.size >= AUTO_SWEEP_MIN_CELLS:
         cells = _greedy_route_numba(values, payoff, traversable, start, goal, params.allow_corner_cutting)
@@ -693,7 +787,9 @@ def _plan(
         "%s route %s -> %s: %d cells, %.1f m, %d waypoints",
         planner, _fmt_en(start_en), _fmt_en(goal_en), len(cells), length_m, len(waypoints),
     )
-    return PlannedRoute(cells_rc=cells, waypoints_en_m=waypoints, length_m=length_m, planner=planner, values=values)
+    nearest_m = float(hazard_m[cells[:, 0], cells[:, 1]].min())
+    return PlannedRoute(cells_rc=cells, waypoints_en_m=waypoints, length_m=length_m, planner=planner, values=values,
+                        min_hazard_distance_m=nearest_m)
 
 
 def plan_route(
@@ -722,3 +818,78 @@ def plan_shortest_route(
     simplified by line of sight.
     """
     return _plan(bathymetry, start_en_m, goal_en_m, vehicle_depth_m, params, "shortest")
+
+
+def cell_information_per_m2(bathymetry: BathymetryMap, params: PlannerParams) -> np.ndarray:
+    """Fisher information (1/m²) of one crossing of each cell, with the filter's figures in params."""
+    d_east, d_north = bathymetry.gradient_grid_m_per_m
+    return route_costs.cells_information_per_m2(
+        d_east**2 + d_north**2, cell_m=bathymetry.cell_m, sonar_sigma_m=params.sonar_sigma_m,
+        map_sigma_m=params.map_sigma_m, map_error_length_m=params.map_error_length_m,
+        ping_spacing_m=params.ping_spacing_m,
+    )
+
+
+# A recovery detour goes to informative terrain at least this many cells from the start: the
+# vehicle is already over what lies nearer, and that has not brought its spread back.
+RECOVERY_MIN_CELLS = 3
+
+
+def nearest_informative_en_m(
+    bathymetry: BathymetryMap, start_en_m, *, vehicle_depth_m: float, params: PlannerParams, sigma_m: float
+) -> tuple[float, float]:
+    """The nearest (along the grid, keeping the hazard margin) centre of a 3x3 patch whose mean
+    crossing information is at least 1/sigma_m² (i.e. one crossing would bring the position to
+    sigma_m), at least RECOVERY_MIN_CELLS cells from the start. PlanningError if there is none."""
+    if not (math.isfinite(sigma_m) and sigma_m > 0):
+        raise PlanningError(f"recovery sigma must be > 0, got {sigma_m!r}")
+    deep_enough, hazard_m = _hazards(bathymetry, vehicle_depth_m, params)
+    start_en, start = _snap(bathymetry, deep_enough, start_en_m, "start", vehicle_depth_m, params.clearance_m)
+    traversable = _keep_margin(deep_enough, hazard_m, params.hazard_margin_m, ((start_en, start, "start"),))
+    patch = ndimage.uniform_filter(cell_information_per_m2(bathymetry, params), size=3, mode="constant")
+    rows, cols = np.indices(traversable.shape)
+    far_enough = np.maximum(np.abs(rows - start[0]), np.abs(cols - start[1])) >= RECOVERY_MIN_CELLS
+    candidates = traversable & far_enough & (patch >= 1.0 / sigma_m**2)
+    if not candidates.any():
+        raise PlanningError(
+            f"no informative terrain on the map {bathymetry.name!r} gives {sigma_m:g} m in one crossing "
+            f"at vehicle depth {vehicle_depth_m:.1f} m"
+        )
+    zero = np.zeros(traversable.shape)
+    zero[start] = params.lambda_goal
+    # Distances from the start (moves are symmetric): the start as the "goal" of a zero payoff.
+    to_start = params.lambda_goal - shortest_path_values(zero, traversable, start, replace(params, gamma=1.0))
+    to_start = np.where(candidates, to_start, np.inf)
+    best = np.unravel_index(int(np.argmin(to_start)), to_start.shape)
+    if not np.isfinite(to_start[best]):
+        raise PlanningError(f"no informative terrain is reachable from {_fmt_en(start_en)} at vehicle depth {vehicle_depth_m:.1f} m")
+    east_m, north_m = bathymetry.cell_center(best[0], best[1])
+    return float(east_m), float(north_m)
+
+
+def plan_recovery_route(
+    bathymetry: BathymetryMap,
+    start_en_m,
+    goal_en_m,
+    *,
+    vehicle_depth_m: float,
+    params: PlannerParams = PlannerParams(),
+    sigma_m: float,
+    aware: bool = True,
+) -> PlannedRoute:
+    """A route that first goes over the nearest informative terrain (:func:`nearest_informative_en_m`
+    with ``sigma_m``), then on to the goal: two legs of :func:`plan_route` (or of the shortest
+    planner with ``aware=False``) joined at the detour point."""
+    via = nearest_informative_en_m(bathymetry, start_en_m, vehicle_depth_m=vehicle_depth_m, params=params, sigma_m=sigma_m)
+    planner = plan_route if aware else plan_shortest_route
+    first = planner(bathymetry, start_en_m, via, vehicle_depth_m=vehicle_depth_m, params=params)
+    second = planner(bathymetry, via, goal_en_m, vehicle_depth_m=vehicle_depth_m, params=params)
+    cells = np.concatenate([first.cells_rc, second.cells_rc[1:]])
+    waypoints = np.concatenate([first.waypoints_en_m, second.waypoints_en_m[1:]])
+    for array in (cells, waypoints):
+        array.setflags(write=False)
+    return PlannedRoute(
+        cells_rc=cells, waypoints_en_m=waypoints, length_m=first.length_m + second.length_m,
+        planner=first.planner, values=None,
+        min_hazard_distance_m=min(first.min_hazard_distance_m, second.min_hazard_distance_m), via_en_m=via,
+    )

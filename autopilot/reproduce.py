@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.closed_loop import LoopResult, LoopSettings, run_closed_loop
-from autopilot.core import AutopilotConfig, filter_params_for, terrain_nav_filter_params
+from autopilot.core import AutopilotConfig, filter_params_for, planner_params_for, terrain_nav_filter_params
 from autopilot.crlb import CrlbParams, posterior_crlb
 from autopilot.guidance import GuidanceParams
 from autopilot.localizer import ParticleFilterParams
@@ -42,7 +42,7 @@ from autopilot.planner import PlannedRoute, PlannerParams, plan_route, plan_shor
 from mission import builtin_maps
 from mission.bathymetry import MapError
 from mission.cli_types import non_negative, positive
-from mission.flight_profile import profile_for
+from mission.flight_profile import PROFILES, profile_for
 from mission.maps import load_map
 from sim_vehicle.lockstep import seed_streams
 from sim_vehicle.sensors import CompassParams, ImuNoise, SonarParams, table1_imu
@@ -122,6 +122,7 @@ def harbour_scenarios(map_path: Path) -> list[Scenario]:
         compass_bias_sigma_deg=profile.world_compass_bias_deg,
         imu=table1_imu(profile.dt_s),
         filter=filter_params_for(profile, bathy),
+        planner_params=planner_params_for(profile, filter_params_for(profile, bathy)),
         description=f"paper Figs. 6-7 on the Leixoes harbour survey {map_path.name}: depth 2 m, world error {profile.world_error_m} m",
     )
     scenarios = [replace(base, name=f"harbour-{p}", planner=p) for p in PLANNERS]
@@ -147,6 +148,7 @@ def default_scenarios(harbour_map: Path | None = DEFAULT_HARBOUR_MAP) -> list[Sc
         lookahead_m=5.0,
         acceptance_radius_m=1.0,
         goal_radius_m=3.0,
+        planner_params=planner_params_for(PROFILES["toy"], terrain_nav_filter_params()),
         description="paper Figs. 3-4: toy map, (15, 15) -> (60, 25), 1 m cells",
     )
     salish = Scenario(
@@ -171,6 +173,7 @@ def default_scenarios(harbour_map: Path | None = DEFAULT_HARBOUR_MAP) -> list[Sc
         goal_radius_m=1000.0,
         # Eq. 13 has no range limit; an idealised echo-sounder that reaches the floor of the strait.
         sonar_max_range_m=2000.0,
+        planner_params=planner_params_for(PROFILES["regional"], terrain_nav_filter_params()),
         description="paper Figs. 6-7 on a real map: matplotlib's Salish Sea topobathy, 2 km cells",
     )
     harbour: list[Scenario] = []
@@ -329,6 +332,11 @@ def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult]
             "lambda_goal": scenario.planner_params.lambda_goal,
             "lambda_cost": scenario.planner_params.lambda_cost,
             "gamma": scenario.planner_params.gamma,
+            "payoff": scenario.planner_params.payoff,
+            "terrain_quantile": scenario.planner_params.terrain_quantile,
+            "information_sigma_m": scenario.planner_params.information_sigma_m,
+            "hazard_margin_m": scenario.planner_params.hazard_margin_m,
+            "min_hazard_distance_m": route.min_hazard_distance_m,
             "goal_radius_m": scenario.goal_radius_m,
             "sonar_max_range_m": scenario.sonar_max_range_m,
             "start_en_m": list(scenario.start_en_m),

@@ -163,19 +163,40 @@ class BathymetryMap:
 
     # --- terrain measures -------------------------------------------------------------------
     @cached_property
-    def terrain_variation(self) -> np.ndarray:
-        """M_I of the paper's eq. 4: max(|d depth/d east|, |d depth/d north|), scaled to [0, 1].
+    def gradient_grid_m_per_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """(d depth/d east, d depth/d north) at every node, central differences in m/m.
 
-        Gradients are central differences in metres per metre; cells whose gradient involves
-        missing data get 0 (no information there). A perfectly flat map gives all zeros.
+        0 where the difference involves missing data, or at a node without data (no information
+        there). Read-only.
         """
         d_north, d_east = np.gradient(self.depth_m, self.cell_m)
-        mi = np.maximum(np.abs(d_east), np.abs(d_north))  # NaN if either gradient touches a hole
         # A hole's own central difference skips it, so mask the hole itself as well.
-        mi = np.where(np.isfinite(mi) & np.isfinite(self.depth_m), mi, 0.0)
+        valid = np.isfinite(d_north) & np.isfinite(d_east) & np.isfinite(self.depth_m)
+        d_east = np.where(valid, d_east, 0.0)
+        d_north = np.where(valid, d_north, 0.0)
+        for grid in (d_east, d_north):
+            grid.setflags(write=False)
+        return d_east, d_north
+
+    @cached_property
+    def terrain_slope(self) -> np.ndarray:
+        """max(|d depth/d east|, |d depth/d north|) in m/m: eq. 4's measure before normalising."""
+        d_east, d_north = self.gradient_grid_m_per_m
+        slope = np.maximum(np.abs(d_east), np.abs(d_north))
+        slope.setflags(write=False)
+        return slope
+
+    @cached_property
+    def terrain_variation(self) -> np.ndarray:
+        """M_I of the paper's eq. 4: :attr:`terrain_slope` scaled to [0, 1] by its peak.
+
+        Cells whose gradient involves missing data get 0 (no information there). A perfectly
+        flat map gives all zeros. (The planner can normalise by a quantile instead:
+        :mod:`autopilot.route_costs`.)
+        """
+        mi = self.terrain_slope
         peak = mi.max()
-        if peak > 0:
-            mi = mi / peak
+        mi = mi / peak if peak > 0 else mi.copy()
         mi.setflags(write=False)
         return mi
 

@@ -115,12 +115,14 @@ def route_message(
     georef: Georef,
     depth_m: float,
     goal_en_m: Sequence[float] | None = None,
+    reason: str = "",
 ) -> RouteV1:
     wps = np.asarray(route.waypoints_en_m, dtype=float).reshape(-1, 2)
     lat, lon = georef.to_geodetic(wps[:, 0], wps[:, 1])
     lat = np.atleast_1d(np.asarray(lat, dtype=float))
     lon = np.atleast_1d(np.asarray(lon, dtype=float))
     goal = goal_en_m if goal_en_m is not None else wps[-1]
+    via = getattr(route, "via_en_m", None)
     return RouteV1(
         time_s=float(time_s),
         route_id=int(route_id),
@@ -131,6 +133,9 @@ def route_message(
         goal_north_m=float(goal[1]),
         waypoints_en_m=tuple((float(e), float(n)) for e, n in wps),
         waypoints_latlon_deg=tuple((float(a), float(b)) for a, b in zip(lat, lon, strict=True)),
+        reason=reason,
+        via_east_m=float(via[0]) if via is not None else math.nan,
+        via_north_m=float(via[1]) if via is not None else math.nan,
     )
 
 

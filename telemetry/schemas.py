@@ -241,6 +241,12 @@ class RouteV1(Message):
     goal_north_m: float
     waypoints_en_m: tuple[tuple[float, float], ...]  # (east_m, north_m), start first, goal last
     waypoints_latlon_deg: tuple[tuple[float, float], ...]  # (lat_deg, lon_deg), same order
+    # Why this route was planned: "" for an operator's goal or mission leg, "replan: <why>" when the
+    # autopilot planned it again because its filter weakened (then via_* is the informative
+    # terrain it goes over first).
+    reason: str = ""
+    via_east_m: float = math.nan
+    via_north_m: float = math.nan
 
     def __post_init__(self) -> None:
         if len(self.waypoints_en_m) != len(self.waypoints_latlon_deg):

@@ -38,7 +38,7 @@ UNITLESS = {
     "ess", "ess_fraction", "n_particles", "localised", "route_id", "planner", "waypoints_en_m",
     "waypoints_latlon_deg", "active_index", "finished", "state", "mode", "armed", "current_item", "item_count",
     "mission_state", "opaque_id", "prearm_problem", "failsafes", "comm_errors", "sim_frames", "sim_retransmissions",
-    "system_id", "diverged", "nis_mean",
+    "system_id", "diverged", "nis_mean", "reason",
     "role", "version", "pid", "published", "dropped", "send_errors", "keys", "nav", "mission", "health", "truth",
 } | {f"{n}_ok" for n in ("sim_link", "gcs_link", "imu", "compass", "pressure", "gps", "sonar", "prearm", "motors")}
 

@@ -38,13 +38,14 @@ import math
 from collections.abc import Callable, Mapping
 from functools import partial
 
-from autopilot.core import AutopilotConfig, filter_params_for, terrain_nav_filter_params
+from autopilot.core import AutopilotConfig, filter_params_for, planner_params_for, terrain_nav_filter_params
 from autopilot.guidance import GuidanceParams
 from autopilot.localizer import ParticleFilterParams
 from autopilot.planner import PlannerParams
+from autopilot.replanning import ReplanParams
 from autopilot.service.params import ParamKind, ParamSpec, to_float32
 from mission.bathymetry import BathymetryMap
-from mission.flight_profile import profile_for
+from mission.flight_profile import PROFILES, profile_for
 
 AT_SURFACE = "at the next GPS fix at the surface"
 NEXT_GOAL = "with the next goal"
@@ -58,6 +59,7 @@ FS_NAV_RESPREAD = 0  # FS_NAV_ACTION: re-spread the particle cloud and continue
 FS_NAV_SURFACE = 1  # FS_NAV_ACTION: surface for a GPS fix
 
 PF_PARTICLES_MAX = 100_000
+PAYOFF_CODES = {"threshold": 0, "information": 1}  # PLN_PAYOFF
 
 
 def default_lookahead_m(bathymetry: BathymetryMap) -> float:
@@ -95,6 +97,7 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
     """The table, in the order ground stations list it (grouped by prefix)."""
     big = 1e6
     pf = default_filter_params(bathymetry)
+    profile = profile_for(bathymetry)
     return [
         ParamSpec(name="SYSID_THISMAV", kind=INT, default=1, min_value=1, max_value=255, read_only=True,
                   description="MAVLink system id (read-only: set with --sysid)"),
@@ -136,6 +139,25 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
                   description="planner: discount gamma"),
         ParamSpec(name="PLN_CLEARANCE", kind=REAL, default=2.0, min_value=0.0, max_value=100.0, units="m",
                   takes_effect=NEXT_GOAL, description="planner: seafloor clearance below the mission depth"),
+        ParamSpec(name="PLN_PAYOFF", kind=INT, default=PAYOFF_CODES[profile.planner_payoff], min_value=0, max_value=1,
+                  takes_effect=NEXT_GOAL,
+                  description="planner: terrain payoff, 0 threshold on the slope (the paper), 1 sonar information"),
+        ParamSpec(name="PLN_TERR_QUANT", kind=REAL, default=profile.terrain_quantile, min_value=0.01, max_value=1.0,
+                  takes_effect=NEXT_GOAL,
+                  description="planner: threshold payoff's slope normalisation quantile (1 = the map's steepest cell)"),
+        ParamSpec(name="PLN_INFO_SIGMA", kind=REAL, default=profile.information_sigma_m, min_value=0.01, max_value=big,
+                  units="m", takes_effect=NEXT_GOAL,
+                  description="planner: information payoff counts a cell half where one crossing gives this accuracy"),
+        ParamSpec(name="PLN_HAZ_MARGIN", kind=REAL, default=profile.hazard_margin_m, min_value=0.0, max_value=big,
+                  units="m", takes_effect=NEXT_GOAL,
+                  description="planner: routes keep at least this far from shallow water, land and the map edge"),
+        ParamSpec(name="PLN_HAZ_SOFT", kind=REAL, default=profile.hazard_soft_m, min_value=0.0, max_value=big,
+                  units="m", takes_effect=NEXT_GOAL,
+                  description="planner: width of the soft cost beyond the hazard margin (0 = none)"),
+        ParamSpec(name="PLN_REPLAN", kind=INT, default=1, min_value=0, max_value=1,
+                  description="planner: 1 replan over informative terrain when the filter weakens, 0 never"),
+        ParamSpec(name="PLN_REPLAN_SPRD", kind=REAL, default=profile.replan_spread_m, min_value=0.1, max_value=big,
+                  units="m", description="planner: replan when the filter's 2-sigma spread exceeds this"),
         ParamSpec(name="GUID_SPEED", kind=REAL, default=default_cruise_speed_m_s(bathymetry), min_value=0.0, max_value=1.6, units="m/s",
                   takes_effect=AT_SURFACE, description="guidance: cruise speed (1.6 m/s is full thrust)"),
         ParamSpec(name="GUID_LOOKAHEAD", kind=REAL, default=default_lookahead_m(bathymetry), min_value=0.0,
@@ -196,14 +218,32 @@ def guidance_params(values: Mapping[str, float]) -> GuidanceParams:
     )
 
 
-def planner_params(values: Mapping[str, float]) -> PlannerParams:
-    return PlannerParams(
+def planner_params(values: Mapping[str, float], bathymetry: BathymetryMap | None = None) -> PlannerParams:
+    """The map's flight profile's planner (:func:`autopilot.core.planner_params_for`) with the
+    table's PLN_* values, and the noise figures of the filter the PF_* values describe
+    (``bathymetry=None``: the toy profile's)."""
+    profile = profile_for(bathymetry) if bathymetry is not None else PROFILES["toy"]
+    payoff = {code: name for name, code in PAYOFF_CODES.items()}[int(values["PLN_PAYOFF"])]
+    return planner_params_for(
+        profile,
+        filter_params(values, bathymetry),
         alpha=float(values["PLN_ALPHA"]),
         lambda_goal=float(values["PLN_LAMBDA_G"]),
         lambda_cost=float(values["PLN_LAMBDA_C"]),
         gamma=float(values["PLN_GAMMA"]),
         clearance_m=float(values["PLN_CLEARANCE"]),
+        payoff=payoff,
+        terrain_quantile=_real(values, "PLN_TERR_QUANT", profile.terrain_quantile),
+        information_sigma_m=_real(values, "PLN_INFO_SIGMA", profile.information_sigma_m),
+        hazard_margin_m=_real(values, "PLN_HAZ_MARGIN", profile.hazard_margin_m),
+        hazard_soft_m=_real(values, "PLN_HAZ_SOFT", profile.hazard_soft_m),
+        ping_spacing_m=float(values["GUID_SPEED"]) * profile.dt_s if float(values["GUID_SPEED"]) > 0
+        else profile.cruise_speed_m_s * profile.dt_s,
     )
+
+
+def replan_params(values: Mapping[str, float]) -> ReplanParams:
+    return ReplanParams(enabled=bool(int(values["PLN_REPLAN"])), spread_threshold_m=float(values["PLN_REPLAN_SPRD"]))
 
 
 def autopilot_config(values: Mapping[str, float], bathymetry: BathymetryMap | None = None) -> AutopilotConfig:
@@ -217,7 +257,8 @@ def autopilot_config(values: Mapping[str, float], bathymetry: BathymetryMap | No
 def validate(values: Mapping[str, float], bathymetry: BathymetryMap | None = None) -> None:
     """Raise the components' ValueError if the table would not build their configurations."""
     autopilot_config(values, bathymetry)
-    planner_params(values)
+    planner_params(values, bathymetry)
+    replan_params(values)
 
 
 def validator(bathymetry: BathymetryMap) -> Callable[[Mapping[str, float]], None]:
