@@ -56,7 +56,7 @@ class LoopResult:
     final_error_m: float
     max_error_m: float
     path_length_m: float
-    route_finished: bool  # the autopilot believed it arrived
+    route_finished: bool  # the follower finished the route (arrived, or gave up: ``arrival_missed``)
     grounded: bool  # truth went over land / off the map / into the seafloor
     duration_s: float
     final_truth_en_m: tuple[float, float]
@@ -69,6 +69,12 @@ class LoopResult:
     sonar_valid: np.ndarray | None = None  # [K] a sonar return was in the recorded sample
     crlb_sigma_m: np.ndarray | None = None  # [K] posterior CRLB on the position error (evaluation)
     crlb_rmse_m: float = math.nan  # the bound's RMSE over every sample of the run
+    # The follower's final approach (autopilot.guidance): go-arounds flown, whether it gave up
+    # (finished outside the acceptance radius), and the estimate's distance to the last waypoint
+    # when it finished (NaN if it did not).
+    go_arounds: int = 0
+    arrival_missed: bool = False
+    arrival_distance_m: float = math.nan
 
 
 # sqrt of the chi-square(2) 95 % quantile (5.991): the reported 95 % ellipse in 2-D.
@@ -204,6 +210,7 @@ def run_closed_loop(
             break
     if times[-1] != t:
         record(t, st, est, math.isfinite(sample.sonar_range_m))
+    g = core.last_guidance
     return LoopResult(
         time_s=np.asarray(times),
         truth_en_m=np.asarray(truth),
@@ -225,4 +232,7 @@ def run_closed_loop(
         heading_truth_rad=np.asarray(heads),
         speed_truth_uv_m_s=np.asarray(uvs).reshape(-1, 2),
         sonar_valid=np.asarray(sonar_ok, bool),
+        go_arounds=g.go_arounds if g is not None else 0,
+        arrival_missed=bool(g is not None and g.arrival_missed),
+        arrival_distance_m=g.arrival_distance_m if g is not None else math.nan,
     )

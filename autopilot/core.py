@@ -224,6 +224,7 @@ class AutopilotCore:
 
     def set_route(self, waypoints_en_m) -> None:
         self._follower = WaypointFollower(waypoints_en_m, self._config.guidance)
+        self._last_guidance = None  # of the previous route
 
     def clear_route(self) -> None:
         """Drop the route: commands become zero thrust at the configured depth."""

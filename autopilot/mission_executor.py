@@ -12,10 +12,16 @@ Items (the typed items of ``mission.mission_items``):
   item's depth, with the injected leg planner (``autopilot.planner.plan_route``, or the shortest
   route with ``PLN_AWARE = 0``); the route is followed (:class:`Target` FOLLOW, the caller hands
   it to ``AutopilotCore.set_route``). The item is reached when the estimate is within its
-  acceptance radius (param2; 0 = the ``GUID_ACC_RAD`` default in :class:`ExecutorSettings`) or
-  when the route follower has finished the route (it accepts the last waypoint inside its own
-  radius or once it has passed it along the track: the LAUV cannot hover, and turning back to
-  hit a radius smaller than its turning circle would only make it orbit). ``hold_s`` > 0 then
+  acceptance radius (param2; 0 = the ``GUID_ACC_RAD`` default in :class:`ExecutorSettings`).
+  The route follower accepts the leg's last waypoint only inside its own radius (GUID_ACC_RAD),
+  going around when it misses the approach, and gives up after its ``max_go_arounds``
+  (:mod:`autopilot.guidance`). When it finishes with the estimate outside the item's radius (it
+  gave up, or the item's radius is smaller than GUID_ACC_RAD) the item is *missed*: a WARNING
+  :class:`Notice` says by how much, and the mission moves on as ArduPilot does after a waypoint
+  it flew past ("Passed waypoint"): the item completes (MISSION_ITEM_REACHED, which tells a
+  ground station the item is done, not that it was hit) and its hold, loiter or surfacing
+  follows where the vehicle is. Stopping instead would leave a vehicle that cannot hover
+  circling or drifting at zero thrust with the rest of the plan unflown. ``hold_s`` > 0 then
   holds (zero thrust at the item's depth) for that many seconds of simulation time.
 - ``LoiterTime`` (NAV_LOITER_TIME): a leg to the point (arrival radius max(param3, the default)),
   then hold there for param1 seconds of SIMULATION time: zero thrust at the item's depth (the
@@ -397,10 +403,16 @@ class MissionExecutor:
         if self._phase is _Phase.TRANSIT:
             leg = self._leg
             assert leg is not None
-            arrived = finished_route_id == leg.route_id or (
-                position is not None and math.dist(position, leg.target_en_m) <= leg.acceptance_radius_m)
-            if not arrived:
+            off_m = math.dist(position, leg.target_en_m) if position is not None else math.nan
+            if off_m <= leg.acceptance_radius_m:
+                return self._arrived(item, now_s)
+            if finished_route_id != leg.route_id:
                 return Target(kind=TargetKind.FOLLOW, depth_m=leg.depth_m, leg=leg)
+            # The follower is done but the estimate is not inside the item's radius: a miss,
+            # said as one (module docstring), then on as after an arrival.
+            where = f"estimate {off_m:.1f} m from it" if math.isfinite(off_m) else "no estimate"
+            self._events.append(Notice(SEV_WARNING, f"Item {self._seq}: missed, {where} "
+                                                     f"(radius {leg.acceptance_radius_m:g} m); moving on"))
             return self._arrived(item, now_s)
         if self._phase is _Phase.HOLD:
             if now_s >= self._hold_until_s:

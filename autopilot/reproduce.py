@@ -56,6 +56,10 @@ DEFAULT_HARBOUR_MAP = Path("..") / "shared" / "maps" / "apdl-large.npz"
 # The paper's real-map pair on apdl-large: cells (90, 110) -> (250, 25) of its east/north axes.
 HARBOUR_START_EN_M = (-1646.0, 1081.0)
 HARBOUR_GOAL_EN_M = (-46.0, 231.0)
+# Through the harbour entrance on apdl-large, past the breakwater's tip into the inner basin:
+# the route where a planner that knows hazards only by depth skims the shore (5 m from it).
+CHANNEL_START_EN_M = (-1000.0, 1100.0)
+CHANNEL_GOAL_EN_M = (-600.0, 2400.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -131,6 +135,13 @@ def harbour_scenarios(map_path: Path) -> list[Scenario]:
     imu_only = replace(base.filter, compass_sigma_rad=0.0, compass_bias_sigma_rad=0.0)
     scenarios.append(replace(base, name="harbour-dead-reckoning-imu-only", planner="dead-reckoning",
                              compass=False, filter=imu_only))
+    channel = replace(
+        base, start_en_m=CHANNEL_START_EN_M, goal_en_m=CHANNEL_GOAL_EN_M,
+        start_theta_rad=math.pi / 2,  # north, up the outer harbour towards the entrance
+        description=f"through the harbour entrance of {map_path.name} into the inner basin: depth 2 m, "
+                    f"world error {profile.world_error_m} m",
+    )
+    scenarios += [replace(channel, name=f"harbour-channel-{p}", planner=p) for p in PLANNERS[:2]]
     return scenarios
 
 
@@ -189,6 +200,7 @@ def scenario_by_name(harbour_map: Path | None = DEFAULT_HARBOUR_MAP) -> dict[str
 SCENARIO_NAMES = (
     "toy-shortest", "toy-localization-aware",
     "harbour-shortest", "harbour-localization-aware", "harbour-dead-reckoning", "harbour-dead-reckoning-imu-only",
+    "harbour-channel-shortest", "harbour-channel-localization-aware",
     "salish-sea-shortest", "salish-sea-localization-aware",
 )
 

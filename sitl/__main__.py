@@ -315,8 +315,9 @@ def not_reached_reason(row: dict, flight: FlightLog) -> str | None:
         return ("goal not reached: the vehicle grounded (its true track went into the simulated seafloor, "
                 "over land or off the map)")
     how = {"": f"at the {flight.time_limit_s:.0f} s time limit", "estimate": "where the estimate arrived",
-           "autopilot": "where the autopilot reported the goal reached"}.get(flight.arrived_by,
-                                                                              f"({flight.arrived_by})")
+           "autopilot": "where the autopilot reported the goal reached",
+           "autopilot gave up": "where the autopilot reported the goal missed"}.get(
+        flight.arrived_by, f"({flight.arrived_by})")
     return (f"goal not reached: the truth came within {row['closest_to_goal_m']:.1f} m of the goal "
             f"({radius:g} m needed), stopped {how}")
 

@@ -16,9 +16,9 @@ Sequence (every wait bounded in wall time, readiness by handshake only):
    time); GUIDED; send the goal (SET_POSITION_TARGET_LOCAL_NED, with the goal's depth if one
    was given, else NAV_DEPTH);
 5. follow the estimate (GLOBAL_POSITION_INT) until it is within the acceptance radius of the
-   goal (GUID_ACC_RAD, read from the autopilot), the autopilot reports the goal reached, or the
-   simulation-time limit passes (the profile's time_budget_factor x the planned route's length /
-   cruise speed + 120 s);
+   goal (GUID_ACC_RAD, read from the autopilot), the autopilot reports the goal reached or missed
+   (it gave up after its go-arounds), or the simulation-time limit passes (the profile's
+   time_budget_factor x the planned route's length / cruise speed + 120 s);
 6. stop both processes (SIGTERM to each process group; SIGKILL if needed) and evaluate from the
    autopilot's tlog: the truth (HIL_STATE_QUATERNION as received) against the estimate it sent.
 
@@ -181,7 +181,8 @@ class FlightLog:
     start_en_m: tuple[float, float] | None = None
     goal_time_s: float | None = None  # simulation time the goal was accepted
     arrival_time_s: float | None = None  # first estimate inside the acceptance radius
-    arrived_by: str = ""  # "estimate", "autopilot" (Goal reached) or "" (time limit)
+    # "estimate", "autopilot" (Goal reached), "autopilot gave up" (Goal missed) or "" (time limit)
+    arrived_by: str = ""
     acceptance_radius_m: float = math.nan
     planner: str = ""
     planned_length_m: float = math.nan  # of the route the autopilot planned (goal flights)
@@ -523,6 +524,11 @@ def _follow(
                 break
             if any(t.startswith("Goal reached") for _, t in gcs.texts[n_texts:]):
                 flight.arrived_by = "autopilot"
+                break
+            # The autopilot gave up after its go-arounds: it holds at zero thrust from here on,
+            # so waiting for the time limit would only add idle time to the flight.
+            if any(t.startswith("Goal missed") for _, t in gcs.texts[n_texts:]):
+                flight.arrived_by = "autopilot gave up"
                 break
             if sim_s - flight.goal_time_s > limit_s:
                 log.warning("simulation-time limit (%.0f s) reached", limit_s)

@@ -137,8 +137,48 @@ def test_guided_flight_reaches_the_goal_on_the_estimate():
     assert math.hypot(loop.truth.east_m - 60.0, loop.truth.north_m - 25.0) < 3.0
     assert loop.truth.depth_m > 15.0  # it dived
     assert max(errors) < 5.0
+    # The notice says how close the estimate came, against the radius (GUID_ACC_RAD, 1 m on the
+    # toy) and the estimate's own 2-sigma (NavEstimate.spread_m); the 2-sigma printed is the one
+    # of the frame the goal was accepted on, so read it before the next step.
+    est = loop.nav.estimate
+    g = loop.nav._core.last_guidance
+    [text] = [t for _, t in loop.nav.drain_notices() if t.startswith(("Goal reached", "Goal missed"))]
+    assert text == (f"Goal reached: estimate {g.arrival_distance_m:.1f} m from it "
+                    f"(radius 1 m, estimate 2-sigma {est.spread_m:.1f} m)")
+    assert g.arrival_distance_m <= 1.0 and not g.arrival_missed
     loop.step()
     assert loop.cmd.thrust_n == 0.0 and loop.cmd.depth_cmd_m == 20.0  # holds at depth
+
+
+def test_a_goal_given_up_on_is_reported_as_missed():
+    """The follower's give-up path, forced: after the dive starts its route is swapped for one whose
+    last point is 3 m abeam (inside the turning circle) with no go-arounds allowed, so the next
+    frame finishes it as a miss. The navigator must say "missed", at WARNING, with the numbers."""
+    from dataclasses import replace
+
+    from autopilot.guidance import WaypointFollower
+
+    loop = Loop(seed=1)
+    loop.run_s(20.2)
+    loop.armed, loop.mode = True, Mode.GUIDED
+    loop.nav.set_goal(60.0, 25.0, None)
+    loop.run_s(5.0)
+    assert loop.nav.following
+    loop.nav.drain_notices()
+    est = loop.nav.estimate
+    core = loop.nav._core
+    port = (-math.sin(est.theta_rad), math.cos(est.theta_rad))
+    abeam = (est.east_m + 3 * port[0], est.north_m + 3 * port[1])
+    core._follower = WaypointFollower([(est.east_m, est.north_m), abeam], replace(core.config.guidance, max_go_arounds=0))
+    loop.step()
+    assert not loop.nav.following and loop.cmd.thrust_n == 0.0
+    g = core.last_guidance
+    assert g.arrival_missed and g.go_arounds == 0 and 2.0 < g.arrival_distance_m < 4.0
+    [(severity, text)] = [(sev, t) for sev, t in loop.nav.drain_notices()
+                          if t.startswith(("Goal reached", "Goal missed"))]
+    assert severity == 4  # MAV_SEVERITY_WARNING
+    assert text == (f"Goal missed: estimate {g.arrival_distance_m:.1f} m from it after 0 go-arounds "
+                    f"(radius 1 m, estimate 2-sigma {loop.nav.estimate.spread_m:.1f} m)")
 
 
 def test_same_seed_same_commands():

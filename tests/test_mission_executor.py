@@ -125,11 +125,15 @@ def test_states_and_a_full_mission():
     assert t2.leg.depth_m == 15.0 and t2.leg.acceptance_radius_m == 1.0  # param2 0 = the default
     assert run.planner.calls[-1][0] == (33.5, 12.5)
     assert [e.seq for e in run.events if isinstance(e, CurrentChanged)] == [0, 1, 2]
-    # Reached by the follower finishing the route (it passed the point), even if outside the radius.
+    # The follower finishing the route outside the item's radius (it gave up after its
+    # go-arounds) no longer counts silently: a WARNING says it was missed and by how much, and the
+    # mission moves on (the item completes, as ArduPilot's "Passed waypoint").
     run.pos = (53.0, 22.0)
     run.finished = t2.leg.route_id
     t3 = run.update()
     assert run.reached() == [0, 1, 2] and t3.kind is TargetKind.SURFACE and t3.depth_m == 0.0
+    [miss] = [e for e in run.events if isinstance(e, Notice) and "missed" in e.text]
+    assert miss.severity == 4 and miss.text == "Item 2: missed, estimate 2.0 m from it (radius 1 m); moving on"
     # Surfacing completes on the depth sensor.
     run.depth = 3.0
     assert run.update().kind is TargetKind.SURFACE
@@ -141,6 +145,23 @@ def test_states_and_a_full_mission():
     states = [e.state for e in run.events if isinstance(e, StateChanged)]
     assert states == [MissionState.NOT_STARTED, MissionState.ACTIVE, MissionState.COMPLETE]
     assert run.update() is final  # COMPLETE holds
+
+
+def test_a_waypoint_counts_only_inside_its_radius_and_a_miss_is_said():
+    run = Run(MissionPlan(items=(Waypoint(position=geo(30, 15), acceptance_radius_m=2.0),
+                                 Waypoint(position=geo(40, 15), acceptance_radius_m=2.0))))
+    leg = run.update().leg
+    run.pos = (31.0, 17.5)  # 2.7 m off, the follower not finished: keep following (no passing rule here)
+    assert run.update().leg is leg and run.reached() == []
+    run.pos = (31.0, 16.5)  # inside the 2 m radius, finished or not: reached, nothing to warn about
+    run.finished = leg.route_id
+    nxt = run.update()
+    assert run.reached() == [0] and nxt.leg.seq == 1
+    assert not [t for t in run.texts() if "missed" in t]
+    run.pos, run.finished = (36.0, 18.0), nxt.leg.route_id  # the follower gave up 5 m off
+    run.update()
+    assert run.reached() == [0, 1] and run.ex.state is MissionState.COMPLETE
+    assert "Item 1: missed, estimate 5.0 m from it (radius 2 m); moving on" in run.texts()
 
 
 def test_end_of_mission_holds_at_depth_and_auto_restarts():

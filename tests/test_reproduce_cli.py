@@ -30,7 +30,8 @@ def survey_file(tmp_path):
 def test_harbour_scenarios_come_from_the_survey_profile(survey_file):
     scenarios = {s.name: s for s in reproduce.harbour_scenarios(survey_file)}
     assert set(scenarios) == {"harbour-shortest", "harbour-localization-aware", "harbour-dead-reckoning",
-                              "harbour-dead-reckoning-imu-only"}
+                              "harbour-dead-reckoning-imu-only", "harbour-channel-shortest",
+                              "harbour-channel-localization-aware"}
     s = scenarios["harbour-shortest"]
     assert s.world_error_m == 0.3 and s.world_error_length_m == 20.0 and s.dt_s == 0.1 and s.vehicle_depth_m == 2.0
     assert s.filter.map_sigma_m > 0 and s.filter.compass_sigma_rad > 0 and s.filter.n_particles >= 5000
@@ -38,6 +39,10 @@ def test_harbour_scenarios_come_from_the_survey_profile(survey_file):
     assert (s.start_en_m, s.goal_en_m) == (reproduce.HARBOUR_START_EN_M, reproduce.HARBOUR_GOAL_EN_M)
     imu_only = scenarios["harbour-dead-reckoning-imu-only"]
     assert imu_only.filter.compass_sigma_rad == 0.0 and not imu_only.compass
+    # Both planners plan with the survey profile's payoff and hazard margin.
+    for name in ("harbour-localization-aware", "harbour-channel-shortest"):
+        p = scenarios[name].planner_params
+        assert p.payoff == "information" and p.hazard_margin_m == 10.0 and p.map_sigma_m == s.filter.map_sigma_m
     # Table 1 at 0.1 s: the same noise density as the toy's 50 Hz.
     assert s.imu.gyro_sigma_rad_s == pytest.approx(0.1 * math.sqrt(0.02 / 0.1))
 

@@ -72,7 +72,8 @@ from autopilot.mission_executor import (
     Target,
     TargetKind,
 )
-from autopilot.planner import PlannedRoute, PlanningError, plan_route, plan_shortest_route
+from autopilot.planner import PlannedRoute, PlanningError, plan_recovery_route, plan_route, plan_shortest_route
+from autopilot.replanning import ReplanMonitor
 from autopilot.service import tuning
 from autopilot.service.commander import Mode
 from autopilot.service.surface_fix import AveragedFix, SurfaceFixAverager, SurfaceFixParams
@@ -155,6 +156,8 @@ class ActiveRoute:
     leg_index: int | None = None
     leg_count: int | None = None
     cruise_speed_m_s: float | None = None  # None = GUID_SPEED
+    acceptance_radius_m: float | None = None  # None = GUID_ACC_RAD (a mission item's param2 otherwise)
+    reason: str = ""  # "" as the operator asked; "replan: <why>" when planned again (_watch_replan)
 
     @property
     def waypoints_en_m(self) -> np.ndarray:
@@ -170,16 +173,22 @@ class ActiveRoute:
 
 
 class _ServiceCore(AutopilotCore):
-    """AutopilotCore whose routes can be flown at a cruise speed other than its configured one
-    (DO_CHANGE_SPEED in a mission). AutopilotCore builds its follower from its own GuidanceParams;
-    this builds it with the speed replaced (the follower is the core's ``_follower``)."""
+    """AutopilotCore whose routes can be flown at a cruise speed and with an acceptance radius
+    other than its configured ones (a mission's DO_CHANGE_SPEED, an item's param2 radius).
+    AutopilotCore builds its follower from its own GuidanceParams; this rebuilds it with those
+    replaced (the follower is the core's ``_follower``)."""
 
-    def set_route(self, waypoints_en_m, *, cruise_speed_m_s: float | None = None) -> None:
-        guidance = self.config.guidance
-        if cruise_speed_m_s is None or cruise_speed_m_s == guidance.cruise_speed_m_s:
-            super().set_route(waypoints_en_m)
-            return
-        self._follower = WaypointFollower(waypoints_en_m, replace(guidance, cruise_speed_m_s=float(cruise_speed_m_s)))
+    def set_route(self, waypoints_en_m, *, cruise_speed_m_s: float | None = None,
+                  acceptance_radius_m: float | None = None) -> None:
+        super().set_route(waypoints_en_m)
+        changes = {}
+        if cruise_speed_m_s is not None:
+            changes["cruise_speed_m_s"] = float(cruise_speed_m_s)
+        if acceptance_radius_m is not None:
+            changes["acceptance_radius_m"] = float(acceptance_radius_m)
+        guidance = replace(self.config.guidance, **changes)
+        if guidance != self.config.guidance:
+            self._follower = WaypointFollower(waypoints_en_m, guidance)
 
 
 class Navigator:
@@ -251,6 +260,9 @@ class Navigator:
         self._mission_route_id: int | None = None  # the executor's id of the leg given to the core
         self._mission_settings_version = -1
         self._mission_settings: ExecutorSettings | None = None
+        self._replan = ReplanMonitor()
+        self._go_arounds_announced = 0  # of the route being flown
+        self.replans = 0  # routes planned again since start (telemetry, tests)
 
     # --- state for telemetry -------------------------------------------------------------------
     @property
@@ -442,13 +454,14 @@ class Navigator:
                 (est.east_m, est.north_m),
                 (east_m, north_m),
                 vehicle_depth_m=depth_m,
-                params=tuning.planner_params(values),
+                params=tuning.planner_params(values, self._map),
             )
         except (PlanningError, ValueError) as exc:
             raise GoalRefused(str(exc)) from None
         goal = Goal(east_m=east_m, north_m=north_m, depth_m=depth_m, route=route)
         self._goal = goal
         self._goal_reached = False
+        self._replan.reset()
         self._apply_route(ActiveRoute(route_id=0, source="guided", route=route, depth_m=depth_m,
                                       goal_en_m=(east_m, north_m)))
         log.info(
@@ -524,6 +537,8 @@ class Navigator:
             self._last_watch_s = t
             if self._watch_divergence(t, armed=armed, mode=mode):
                 step_cmd = None  # the cloud was re-spread: guidance must run on the new estimate
+            if self._watch_replan(t, armed=armed):
+                step_cmd = None  # guidance ran on the route just replaced
             self._watch_localisation(t)
         self._command = self._decide(
             sample, mode=mode, armed=armed, manual=manual, wall_time_s=wall_time_s, step_cmd=step_cmd
@@ -620,6 +635,48 @@ class Navigator:
             (mavlink.MAV_SEVERITY_WARNING, f"Navigation: re-spread the particle cloud (sigma {sigma_m:.0f} m)"))
         return True
 
+    def _watch_replan(self, time_s: float, *, armed: bool) -> bool:
+        """Plan the route being flown again, over the nearest informative terrain, when the filter
+        weakens (:mod:`autopilot.replanning`, PLN_REPLAN, PLN_REPLAN_SPRD); True if replaced.
+
+        Only while a route is followed (GUIDED goal or AUTO leg); the new route goes from the
+        estimate to the same goal at the same depth, keeps the leg's identity for the mission
+        executor, and is announced (STATUSTEXT, the Zenoh route key's ``reason``)."""
+        route, est = self._route, self.estimate
+        if not (armed and self._following and route is not None and est is not None):
+            return False
+        values = self._params.values()
+        params = tuning.replan_params(values)
+        # A divergence counts once the cloud has been re-spread around the estimate (FS_NAV_ACTION
+        # 0): replanning from the estimate the innovation test has just refused would plan from a
+        # wrong place, and with FS_NAV_ACTION 1 the vehicle surfaces instead.
+        ep = self._divergence
+        reason = self._replan.update(params, time_s=time_s, spread_m=est.spread_m,
+                                     diverged=ep is not None and ep.respreads > 0)
+        if reason is None:
+            return False
+        # Terrain whose one crossing would bring the 2-sigma spread to the re-arm level.
+        sigma_m = params.rearm_fraction * params.spread_threshold_m / 2.0
+        try:
+            new = plan_recovery_route(
+                self._map, (est.east_m, est.north_m), route.goal_en_m, vehicle_depth_m=route.depth_m,
+                params=tuning.planner_params(values, self._map), sigma_m=sigma_m, aware=bool(int(values["PLN_AWARE"])),
+            )
+        except (PlanningError, ValueError) as exc:
+            log.warning("replan (%s) failed: %s", reason, exc)
+            self._notices.append((mavlink.MAV_SEVERITY_WARNING, f"Replan ({reason}) failed: {exc}"))
+            return False
+        via = new.via_en_m
+        away_m = math.hypot(via[0] - est.east_m, via[1] - est.north_m) if via is not None else math.nan
+        self.replans += 1
+        self._apply_route(replace(route, route=new, reason=f"replan: {reason}"))
+        if route.source == "guided" and self._goal is not None:
+            self._goal = replace(self._goal, route=new)
+        text = f"Replanning ({reason}): via informative terrain {away_m:.0f} m away, {new.length_m:.0f} m route"
+        log.warning("%s", text)
+        self._notices.append((mavlink.MAV_SEVERITY_WARNING, text))
+        return True
+
     def _on_fix(self, sample: SensorSample, compass_theta_rad: float) -> bool:
         """Use a GPS fix; True if the filter was reset."""
         fix = sample.gps
@@ -692,7 +749,8 @@ class Navigator:
             self._core = _ServiceCore(config, self._map, self._rng)
             self._core.initialise(east_m=east_m, north_m=north_m, theta_rad=theta_rad)
             if self._route is not None:  # the route being flown goes on in the new core
-                self._core.set_route(self._route.route.waypoints_en_m, cruise_speed_m_s=self._route.cruise_speed_m_s)
+                self._core.set_route(self._route.route.waypoints_en_m, cruise_speed_m_s=self._route.cruise_speed_m_s,
+                                     acceptance_radius_m=self._route.acceptance_radius_m)
         self._core.set_imu_bias(*self._imu_bias)
         sa, sg = self._bias_sigmas if self._bias_sigmas is not None else (None, None)
         self._core.filter.reset(
@@ -729,15 +787,46 @@ class Navigator:
             else:
                 yaw_rate = sample.gyro_r_rad_s - self._imu_bias[2] if self.imu_ok else 0.0
                 cmd = self._core.command(yaw_rate)
+            self._announce_go_around()
             if self._core.route_finished:
                 self._goal_reached = True
                 self._following = False
+                # The follower accepts the goal only with the estimate inside GUID_ACC_RAD, or
+                # gives up after its go-arounds (autopilot.guidance); say which, how far the
+                # estimate was, and how far the estimate itself may be off: its 2-sigma is
+                # NavEstimate.spread_m (2 x the std along the covariance's major axis).
                 est = self.estimate
-                off = math.hypot(est.east_m - self._goal.east_m, est.north_m - self._goal.north_m) if est else math.nan
-                self._notices.append((mavlink.MAV_SEVERITY_INFO, f"Goal reached ({off:.1f} m by the estimate)"))
+                g = self._core.last_guidance
+                off = g.arrival_distance_m if g is not None and math.isfinite(g.arrival_distance_m) else (
+                    math.hypot(est.east_m - self._goal.east_m, est.north_m - self._goal.north_m) if est else math.nan)
+                radius_m = self._core.config.guidance.acceptance_radius_m
+                two_sigma_m = est.spread_m if est is not None else math.nan
+                tail = f"(radius {radius_m:g} m, estimate 2-sigma {two_sigma_m:.1f} m)"
+                if g is not None and g.arrival_missed:
+                    n = g.go_arounds
+                    plural = "" if n == 1 else "s"
+                    text = f"Goal missed: estimate {off:.1f} m from it after {n} go-around{plural} {tail}"
+                    log.warning("%s", text)
+                    self._notices.append((mavlink.MAV_SEVERITY_WARNING, text))
+                else:
+                    text = f"Goal reached: estimate {off:.1f} m from it {tail}"
+                    log.info("%s", text)
+                    self._notices.append((mavlink.MAV_SEVERITY_INFO, text))
                 return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
             return replace(cmd, depth_cmd_m=self._depth_cmd_m)
         return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
+
+    def _announce_go_around(self) -> None:
+        """INFO when the follower starts a go-around (it missed the final approach)."""
+        g = self._core.last_guidance if self._core is not None else None
+        if g is None or not g.going_around or g.go_arounds <= self._go_arounds_announced:
+            return
+        self._go_arounds_announced = g.go_arounds
+        limit = self._core.config.guidance.max_go_arounds
+        text = (f"Missed the approach ({g.distance_to_waypoint_m:.1f} m from it by the estimate): "
+                f"going around ({g.go_arounds}/{limit})")
+        log.info("%s", text)
+        self._notices.append((mavlink.MAV_SEVERITY_INFO, text))
 
     # --- AUTO ---------------------------------------------------------------------------------
     def _apply_route(self, route: ActiveRoute) -> None:
@@ -745,7 +834,9 @@ class Navigator:
         assert self._core is not None
         self._route_counter += 1
         self._route = replace(route, route_id=self._route_counter)
-        self._core.set_route(route.route.waypoints_en_m, cruise_speed_m_s=route.cruise_speed_m_s)
+        self._core.set_route(route.route.waypoints_en_m, cruise_speed_m_s=route.cruise_speed_m_s,
+                             acceptance_radius_m=route.acceptance_radius_m)
+        self._go_arounds_announced = 0
         if route.source != "mission":
             self._mission_route_id = None
 
@@ -753,7 +844,7 @@ class Navigator:
         if self._mission_settings is None or self._mission_settings_version != self._params.version:
             values = self._params.values()
             planner = plan_route if int(values["PLN_AWARE"]) else plan_shortest_route
-            params = tuning.planner_params(values)
+            params = tuning.planner_params(values, self._map)
 
             def plan_leg(start, goal, depth_m: float) -> PlannedRoute:
                 return planner(self._map, start, goal, vehicle_depth_m=depth_m, params=params)
@@ -791,8 +882,9 @@ class Navigator:
                 self._apply_route(ActiveRoute(
                     route_id=0, source="mission", route=leg.route, depth_m=leg.depth_m, goal_en_m=leg.target_en_m,
                     mission_seq=leg.seq, leg_index=leg.index, leg_count=leg.count,
-                    cruise_speed_m_s=leg.cruise_speed_m_s))
+                    cruise_speed_m_s=leg.cruise_speed_m_s, acceptance_radius_m=leg.acceptance_radius_m))
                 self._mission_route_id = leg.route_id
+                self._replan.reset()
                 step_cmd = None  # the step ran guidance on the previous route
             self._following = True
             self._depth_cmd_m = leg.depth_m
@@ -801,6 +893,7 @@ class Navigator:
             else:
                 yaw_rate = sample.gyro_r_rad_s - self._imu_bias[2] if self.imu_ok else 0.0
                 cmd = self._core.command(yaw_rate)
+            self._announce_go_around()
             if self._core.route_finished:
                 self._mission_force = True  # the executor decides what comes next, on the next frame
                 self._following = False

@@ -405,7 +405,8 @@ class AutopilotService:
                 self._published_route_id = route_id
                 if active is not None:
                     msg = zenoh_adapters.route_message(active.route, time_s=t, route_id=active.route_id, georef=self.map,
-                                                       depth_m=active.depth_m, goal_en_m=active.goal_en_m)
+                                                       depth_m=active.depth_m, goal_en_m=active.goal_en_m,
+                                                       reason=active.reason)
                 else:
                     msg = zenoh_adapters.empty_route_message(time_s=t, route_id=0)
                 tm.publish(ROUTE, msg)
