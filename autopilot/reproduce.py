@@ -38,7 +38,7 @@ from autopilot.core import AutopilotConfig, filter_params_for, planner_params_fo
 from autopilot.crlb import CrlbParams, posterior_crlb
 from autopilot.guidance import GuidanceParams
 from autopilot.localizer import ParticleFilterParams
-from autopilot.planner import PlannedRoute, PlannerParams, plan_route, plan_shortest_route
+from autopilot.planner import PAYOFFS, PlannedRoute, PlannerParams, plan_route, plan_shortest_route
 from mission import builtin_maps
 from mission.bathymetry import MapError
 from mission.cli_types import non_negative, positive
@@ -435,6 +435,12 @@ def cli(argv: list[str] | None = None) -> int:
                             "(default: the map's flight profile: 0.3 m on the harbour, 0 on the toy and the Salish Sea)")
     world.add_argument("--world", metavar="FILE", help="another grid as the simulated seafloor (every scenario's map must overlap it)")
     ap.add_argument("--world-error-length-m", type=positive, metavar="L", help="correlation length of the error field (default two cells)")
+    ap.add_argument("--payoff", choices=PAYOFFS, help="the planner's terrain payoff for every scenario (default: the "
+                    "map's flight profile's: the paper's threshold on the toy, information on the harbour)")
+    ap.add_argument("--terrain-quantile", type=positive, metavar="Q",
+                    help="the threshold payoff's slope normalisation quantile, 0 < Q <= 1 (default: the profile's)")
+    ap.add_argument("--hazard-margin-m", type=non_negative, metavar="M",
+                    help="the planners' hard distance to hazards (default: the profile's, 10 m on the harbour)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -469,6 +475,13 @@ def cli(argv: list[str] | None = None) -> int:
         scenarios = [replace(sc, world_error_m=args.world_error_m) for sc in scenarios]
     if args.world_error_length_m is not None:
         scenarios = [replace(sc, world_error_length_m=args.world_error_length_m) for sc in scenarios]
+    planner = {k: v for k, v in (("payoff", args.payoff), ("terrain_quantile", args.terrain_quantile),
+                                 ("hazard_margin_m", args.hazard_margin_m)) if v is not None}
+    if planner:
+        try:
+            scenarios = [replace(sc, planner_params=replace(sc.planner_params, **planner)) for sc in scenarios]
+        except ValueError as exc:
+            ap.error(str(exc))
     if not scenarios:
         return 0
     run(scenarios, args.seeds, args.out, workers=args.workers, figures=not args.no_figures, progress=not args.no_progress)

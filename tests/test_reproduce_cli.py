@@ -60,6 +60,9 @@ def test_without_the_harbour_map_the_rows_are_skipped_with_one_line(tmp_path, ca
     (["--world-error-m", "0.3", "--world", "x.npz"], "not allowed with"),
     (["--world-error-length-m", "0"], "--world-error-length-m"),
     (["--world", "missing.npz", "--scenario", "toy-shortest"], "--world"),
+    (["--terrain-quantile", "2", "--scenario", "toy-shortest"], "terrain_quantile must be in (0, 1]"),
+    (["--payoff", "fisher"], "--payoff"),
+    (["--hazard-margin-m", "-1"], "--hazard-margin-m"),
 ])
 def test_bad_world_options_exit_2_with_a_message(argv, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as info:
