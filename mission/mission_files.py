@@ -22,6 +22,11 @@ Values are refused as malformed when the wire cannot carry them (not a number, i
 range) and when a global position is not a position (latitude outside +-90, longitude outside
 +-180). Whether the vehicle can fly a plan is not the file's business: that is
 :func:`mission.mission_items.validate_items`, on the vehicle.
+
+**Bounds.** No input raises anything but :class:`MissionFileError`: a file is read only if it is
+a regular file of at most :data:`MAX_FILE_BYTES`, JSON nested deeper than
+:data:`mission.bounded_json.DEFAULT_MAX_DEPTH` is refused before parsing (the json module would
+raise RecursionError), and numbers too large for a float are refused by field.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mission.bounded_json import InputLimitError, loads_bounded, read_file_bounded
 from mission.mission_items import (
     DEG_E7,
     FRAME_GLOBAL,
@@ -63,6 +69,10 @@ PLAN_GEOFENCE_VERSION = 2
 PLAN_RALLY_VERSION = 2
 MAV_AUTOPILOT_GENERIC = 0
 MAV_TYPE_SUBMARINE = 12
+# 65535 items of a .plan written with indent 4 are about 26 MB; 32 MiB admits the largest mission
+# the protocol can carry and refuses the file that would exhaust memory.
+MAX_FILE_BYTES = 32 << 20
+_SHOW_CHARS = 40  # of a refused JSON value quoted in a message
 
 
 class MissionFileError(ValueError):
@@ -244,12 +254,21 @@ def write_wpl(plan: MissionPlan, home: GeoPosition | None = None) -> str:
 
 
 # --- QGroundControl .plan -----------------------------------------------------------------------------------
+def _show(value: Any) -> str:
+    """A JSON value for a message, cut short (a refused value may be a megabyte of array)."""
+    text = json.dumps(value)
+    return text if len(text) <= _SHOW_CHARS else text[: _SHOW_CHARS - 3] + "..."
+
+
 def _json_number(source: str, path: str, value: Any, *, allow_null: bool = False) -> float:
     if value is None and allow_null:
         return math.nan
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise MissionFileError(source, path, f"must be a number{' or null' if allow_null else ''}, got {json.dumps(value)}")
-    v = float(value)
+        raise MissionFileError(source, path, f"must be a number{' or null' if allow_null else ''}, got {_show(value)}")
+    try:
+        v = float(value)
+    except OverflowError:  # an integer literal beyond float range (JSON has no size limit)
+        raise MissionFileError(source, path, "does not fit a float32") from None
     if math.isinf(v):
         raise MissionFileError(source, path, "must be finite")
     try:
@@ -259,10 +278,12 @@ def _json_number(source: str, path: str, value: Any, *, allow_null: bool = False
 
 
 def _json_int(source: str, path: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
-        raise MissionFileError(source, path, f"must be an integer, got {json.dumps(value)}")
-    if not lo <= int(value) <= hi:
-        raise MissionFileError(source, path, f"{int(value)} outside {lo}..{hi}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+            isinstance(value, float) and not value.is_integer()):
+        raise MissionFileError(source, path, f"must be an integer, got {_show(value)}")
+    if not lo <= value <= hi:  # compared before int(): a huge integer needs no conversion to be refused
+        shown = str(int(value)) if isinstance(value, float) else _show(value)
+        raise MissionFileError(source, path, f"{shown} outside {lo}..{hi}")
     return int(value)
 
 
@@ -281,12 +302,16 @@ def _json_list(source: str, path: str, value: Any) -> list:
 def read_qgc_plan(text: str, *, source: str = "<plan>") -> PlanFile:
     """Parse a QGroundControl .plan (SimpleItems only; ComplexItems are refused by name)."""
     try:
-        root = json.loads(text.lstrip("\ufeff"))
+        root = loads_bounded(text.lstrip("\ufeff"))
     except json.JSONDecodeError as exc:
         raise MissionFileError(source, f"line {exc.lineno} column {exc.colno}", f"not valid JSON ({exc.msg})") from None
+    except InputLimitError as exc:
+        raise MissionFileError(source, "(top level)", str(exc)) from None
+    except ValueError as exc:  # the json module's own refusals, e.g. an integer of more than 4300 digits
+        raise MissionFileError(source, "(top level)", f"not valid JSON ({exc})") from None
     root = _json_object(source, "(top level)", root)
     if root.get("fileType") != "Plan":
-        raise MissionFileError(source, "fileType", f"must be \"Plan\", got {json.dumps(root.get('fileType'))}")
+        raise MissionFileError(source, "fileType", f"must be \"Plan\", got {_show(root.get('fileType'))}")
     if "version" in root and _json_int(source, "version", root["version"], 0, 1000) != PLAN_FILE_VERSION:
         raise MissionFileError(source, "version", f"unsupported Plan file version {root['version']} "
                                                   f"(QGroundControl writes {PLAN_FILE_VERSION})")
@@ -309,7 +334,7 @@ def read_qgc_plan(text: str, *, source: str = "<plan>") -> PlanFile:
                 f"ComplexItem ({complex_type}) is not supported: surveys, corridor and structure scans are "
                 f"expanded by QGroundControl only; replace it with simple waypoints", field="type")
         if kind != "SimpleItem":
-            raise MissionFileError(source, f"{base}.type", f"must be \"SimpleItem\", got {json.dumps(kind)}")
+            raise MissionFileError(source, f"{base}.type", f"must be \"SimpleItem\", got {_show(kind)}")
         command = _json_int(source, f"{base}.command", item.get("command"), 0, 65535)
         frame = _json_int(source, f"{base}.frame", item.get("frame"), 0, 255)
         params = _json_list(source, f"{base}.params", item.get("params"))
@@ -322,7 +347,7 @@ def read_qgc_plan(text: str, *, source: str = "<plan>") -> PlanFile:
         z = _json_number(source, f"{base}.params[6]", params[6], allow_null=True)
         auto = item.get("autoContinue", True)
         if not isinstance(auto, bool):
-            raise MissionFileError(source, f"{base}.autoContinue", f"must be true or false, got {json.dumps(auto)}")
+            raise MissionFileError(source, f"{base}.autoContinue", f"must be true or false, got {_show(auto)}")
         if "doJumpId" in item:
             _json_int(source, f"{base}.doJumpId", item["doJumpId"], 0, 2**31 - 1)
 
@@ -420,13 +445,18 @@ def parse_mission_text(text: str, *, source: str) -> PlanFile:
                                              "QGroundControl .plan (JSON object)")
 
 
-def read_mission_file(path: str | os.PathLike[str]) -> PlanFile:
-    """Read a .plan or QGC WPL file, recognised by content (not by extension)."""
+def read_mission_file(path: str | os.PathLike[str], *, max_bytes: int = MAX_FILE_BYTES) -> PlanFile:
+    """Read a .plan or QGC WPL file, recognised by content (not by extension).
+
+    Every failure is a MissionFileError: unreadable, not a regular file, more than ``max_bytes``,
+    not UTF-8, malformed (see the module docstring's bounds)."""
     source = str(path)
     try:
-        data = Path(path).read_bytes()
+        data = read_file_bounded(path, max_bytes=max_bytes)
     except OSError as exc:
         raise MissionFileError(source, "file", exc.strerror or str(exc)) from None
+    except InputLimitError as exc:
+        raise MissionFileError(source, "file", str(exc)) from None
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:

@@ -3,8 +3,9 @@
 :class:`VehicleMissionServer` is the vehicle side (plugged into ``lauv-autopilot``),
 :class:`GcsMissionClient` the ground-station side (``lauv-mission``, tests, benchmarks). Neither
 touches a socket or a clock: feed them received pymavlink message objects with ``now_s`` from an
-injected clock (``receive(msg, now_s=...)``), call ``poll(now_s=...)`` for the timers (at
-``next_deadline_s`` or on a regular tick), and send what they return. Every call returns a
+injected clock (``receive(msg, now_s=...)``; the vehicle side also takes the sender's transport
+``address`` as data), call ``poll(now_s=...)`` for the timers (at ``next_deadline_s`` or on a
+regular tick), and send what they return. Every call returns a
 :class:`Step`: ``messages`` (each an :class:`Outgoing` with its destination system/component and
 the opaque ``peer`` token it belongs to) and ``events``.
 
@@ -24,9 +25,13 @@ Spec rules implemented (mavlink-devguide ``services/mission.md``; see ``docs/mis
   is ignored: re-requesting on duplicates would start a second request stream that never dies;
 - **atomic**: an upload replaces the plan only when every item arrived and the plan validated;
   any error or cancellation keeps the previous plan;
-- one upload at a time: MISSION_COUNT / MISSION_CLEAR_ALL from another system/component while an
-  upload runs get MISSION_ACK DENIED and the running upload is not disturbed. Downloads are
-  served to anyone at any time from a per-requester snapshot of the plan taken at
+- a transfer belongs to a :class:`Sender`: the sender's transport address (host, port) AND its
+  sysid/compid. Two ground stations with the same ids (255/190 is the default of QGroundControl
+  and ``lauv-mission``) on two ports are two senders;
+- one upload at a time: MISSION_COUNT / MISSION_CLEAR_ALL from any other sender while an upload
+  runs get MISSION_ACK DENIED; its items and MISSION_ACKs are ignored (logged). Nothing but the
+  owner's messages changes the upload, so the plan stored and ACKed is only ever the owner's.
+  Downloads are served to anyone at any time from a per-requester snapshot of the plan taken at
   MISSION_REQUEST_LIST, so a download that overlaps an upload is never a mix of two plans.
 
 pymavlink 2.4.50's common dialect predates MISSION_ACK.opaque_id, MISSION_COUNT.opaque_id and
@@ -176,6 +181,34 @@ def opaque_id_of(msg: mavlink.MAVLink_message) -> int:
 
 
 # --- common values -------------------------------------------------------------------------------------------
+Address = tuple  # (host, port) as the transport reports it (asyncio / socket.recvfrom)
+
+
+@dataclass(frozen=True)
+class Sender:
+    """Who a message came from, and so who a transfer belongs to: the transport ``address``
+    (None on a transport without one: a serial line, an in-memory test) and the MAVLink ids.
+
+    The ids alone do not tell two ground stations apart: QGroundControl and ``lauv-mission`` are
+    both 255/190 by default, and with sessions keyed by the ids a second one's MISSION_COUNT was
+    taken for the first restarting, so the vehicle stored (and ACKed) C0 C1 A2 A3 (issue 11).
+    """
+
+    address: Address | None
+    system: int
+    component: int
+
+    @property
+    def ids(self) -> tuple[int, int]:
+        return self.system, self.component
+
+    def __str__(self) -> str:
+        ids = f"{self.system}/{self.component}"
+        if self.address is None:
+            return ids
+        return f"{ids} at {self.address[0]}:{self.address[1]}"
+
+
 @dataclass(frozen=True, kw_only=True)
 class MissionTimeouts:
     """The spec's recommended values (QGroundControl uses exactly these)."""
@@ -215,6 +248,7 @@ class PlanAccepted:
     source_system: int
     source_component: int
     peer: object | None = None
+    source_address: Address | None = None
 
 
 @dataclass(frozen=True)
@@ -226,6 +260,7 @@ class UploadFailed:
     source_system: int
     source_component: int
     peer: object | None = None
+    source_address: Address | None = None
 
     @property
     def name(self) -> str:
@@ -292,6 +327,10 @@ def _source(msg: mavlink.MAVLink_message) -> tuple[int, int]:
     return msg.get_srcSystem(), msg.get_srcComponent()
 
 
+def _sender(msg: mavlink.MAVLink_message, address: Address | None) -> Sender:
+    return Sender(address, msg.get_srcSystem(), msg.get_srcComponent())
+
+
 def _mission_type(msg: mavlink.MAVLink_message) -> int:
     return int(getattr(msg, "mission_type", MISSION_TYPE_MISSION))
 
@@ -299,13 +338,16 @@ def _mission_type(msg: mavlink.MAVLink_message) -> int:
 # --- the vehicle side -----------------------------------------------------------------------------------------
 @dataclass
 class _Upload:
-    key: tuple[int, int]
+    owner: Sender
     peer: object | None
     mission_type: int
     count: int
     items: list[WireItem] = field(default_factory=list)
     retries: int = 0
     deadline_s: float = 0.0
+    # Senders whose stray messages were already logged at INFO during this upload: one line per
+    # intruder, not one per item (a 500-item push would otherwise flood the log).
+    intruders_logged: set[Sender] = field(default_factory=set)
 
 
 @dataclass
@@ -329,11 +371,13 @@ class _Finished:
 class VehicleMissionServer:
     """The vehicle's end of the mission protocol; holds the accepted plan.
 
-    Route every message in :attr:`HANDLED_MSG_IDS` to :meth:`receive` (MISSION_SET_CURRENT and
-    MAV_CMD_DO_SET_MISSION_CURRENT stay with the service: it calls :meth:`set_current`), send the
-    returned messages to their ``peer``, call :meth:`poll` every tick (or at
-    :attr:`next_deadline_s`). :attr:`plan` is the accepted plan (immutable); ``on_plan_accepted``
-    (and the :class:`PlanAccepted` event) fires, before the ACK is returned, whenever it changes.
+    Route every message in :attr:`HANDLED_MSG_IDS` to :meth:`receive` with the sender's transport
+    ``address`` (MISSION_SET_CURRENT and MAV_CMD_DO_SET_MISSION_CURRENT stay with the service: it
+    calls :meth:`set_current`), send the returned messages to their ``peer``, call :meth:`poll`
+    every tick (or at :attr:`next_deadline_s`). Every session (upload, download, the memo of a
+    finished upload) belongs to one :class:`Sender`, address and ids. :attr:`plan` is the
+    accepted plan (immutable); ``on_plan_accepted`` (and the :class:`PlanAccepted` event) fires,
+    before the ACK is returned, whenever it changes.
     """
 
     HANDLED_MSG_IDS = frozenset({MSG_COUNT, MSG_ITEM, MSG_ITEM_INT, MSG_REQUEST, MSG_REQUEST_INT, MSG_REQUEST_LIST,
@@ -359,8 +403,10 @@ class VehicleMissionServer:
         self._plan = plan
         self._current_seq = 0
         self._upload: _Upload | None = None
-        self._downloads: dict[tuple[int, int], _DownloadSession] = {}
-        self._finished: dict[tuple[int, int], _Finished] = {}
+        # Both expire after session_expiry_s; their number is bounded by the senders the
+        # transport admits (the service caps ground stations per link).
+        self._downloads: dict[Sender, _DownloadSession] = {}
+        self._finished: dict[Sender, _Finished] = {}
         self._handlers = {
             MSG_COUNT: self._on_count,
             MSG_ITEM: self._on_item,
@@ -398,7 +444,12 @@ class VehicleMissionServer:
 
     @property
     def uploader(self) -> tuple[int, int] | None:
-        return self._upload.key if self._upload is not None else None
+        """The running upload's sysid/compid (see :attr:`upload_owner` for its address too)."""
+        return self._upload.owner.ids if self._upload is not None else None
+
+    @property
+    def upload_owner(self) -> Sender | None:
+        return self._upload.owner if self._upload is not None else None
 
     @property
     def next_deadline_s(self) -> float | None:
@@ -430,13 +481,16 @@ class VehicleMissionServer:
         return msg.get_msgId() in self.HANDLED_MSG_IDS
 
     # --- events in ---------------------------------------------------------------------------------
-    def receive(self, msg: mavlink.MAVLink_message, *, now_s: float, peer: object | None = None) -> Step:
+    def receive(self, msg: mavlink.MAVLink_message, *, now_s: float, peer: object | None = None,
+                address: Address | None = None) -> Step:
+        """``address``: where the message came from, (host, port), as data; None on a transport
+        without addresses (then the ids alone identify a sender, as before)."""
         handler = self._handlers.get(msg.get_msgId())
         if handler is None:
             return NOTHING
         if getattr(msg, "target_system", 0) not in (0, self.sysid) or getattr(msg, "target_component", 0) not in (0, self.compid):
             return NOTHING
-        return handler(msg, now_s, peer)
+        return handler(msg, _sender(msg, address), now_s, peer)
 
     def poll(self, *, now_s: float) -> Step:
         step = NOTHING
@@ -446,7 +500,7 @@ class VehicleMissionServer:
             if up.retries > self._timeouts.max_retries:
                 expected = len(up.items)
                 log.warning("mission upload from %s: no item %d after %d requests, cancelled (old plan kept)",
-                            up.key, expected, up.retries)
+                            up.owner, expected, up.retries)
                 step = self._end_upload(up, CANCELLED, now_s, reason=f"timed out waiting for item {expected}",
                                         timed_out=True)
             else:
@@ -458,52 +512,64 @@ class VehicleMissionServer:
         return step
 
     # --- handlers ----------------------------------------------------------------------------------
-    def _ack(self, key: tuple[int, int], peer, result: int, mission_type: int, opaque_id: int = 0) -> Outgoing:
-        msg = mission_ack_message(target_system=key[0], target_component=key[1], result=result,
+    def _ack(self, to: Sender, peer, result: int, mission_type: int, opaque_id: int = 0) -> Outgoing:
+        msg = mission_ack_message(target_system=to.system, target_component=to.component, result=result,
                                   mission_type=mission_type, opaque_id=opaque_id)
-        return Outgoing(msg, key[0], key[1], peer)
+        return Outgoing(msg, to.system, to.component, peer)
 
     def _request(self, up: _Upload, now_s: float) -> Outgoing:
         seq = len(up.items)
         up.deadline_s = now_s + self._timeouts.item_s
         # Addressed to the sender of MISSION_COUNT: MAVProxy drops requests for other ids.
         msg = mavlink.MAVLink_mission_request_int_message(
-            target_system=up.key[0], target_component=up.key[1], seq=seq, mission_type=up.mission_type)
-        return Outgoing(msg, up.key[0], up.key[1], up.peer)
+            target_system=up.owner.system, target_component=up.owner.component, seq=seq, mission_type=up.mission_type)
+        return Outgoing(msg, up.owner.system, up.owner.component, up.peer)
 
-    def _on_count(self, msg, now_s: float, peer) -> Step:
-        key = _source(msg)
+    def _ignored(self, up: _Upload, sender: Sender, what: str) -> Step:
+        """A transfer message from someone who does not own the running upload: it must not touch
+        it. Logged once per intruder per upload at INFO (then DEBUG), never answered: the owner's
+        MISSION_COUNT denial already told it, and an answer per stray item would be a flood."""
+        level = logging.DEBUG if sender in up.intruders_logged else logging.INFO
+        up.intruders_logged.add(sender)
+        log.log(level, "mission %s from %s ignored: upload by %s in progress", what, sender, up.owner)
+        return NOTHING
+
+    def _on_count(self, msg, sender: Sender, now_s: float, peer) -> Step:
         mission_type = _mission_type(msg)
         count = int(msg.count)
         up = self._upload
-        if up is not None and up.key != key:
-            reason = f"upload from {up.key[0]}/{up.key[1]} in progress"
-            log.info("mission upload from %s/%s refused: %s", key[0], key[1], reason)
-            return Step((self._ack(key, peer, DENIED, mission_type),),
-                        (UploadFailed(DENIED, reason, key[0], key[1], peer),))
+        if up is not None and up.owner != sender:
+            # Whoever it claims to be: the same ids from another address are another ground station.
+            reason = f"upload by {up.owner} in progress"
+            log.info("mission upload from %s refused: %s", sender, reason)
+            return Step((self._ack(sender, peer, DENIED, mission_type),),
+                        (UploadFailed(DENIED, reason, sender.system, sender.component, peer, sender.address),))
         # The same ground station starting again restarts from item 0: continuing a partial upload
         # could mix two plans if it changed the mission in between.
         self._upload = None
-        self._downloads.pop(key, None)
-        self._finished.pop(key, None)
+        self._downloads.pop(sender, None)
+        self._finished.pop(sender, None)
         verdict = self._validator.check_count(count, mission_type)
         if not verdict.accepted:
             log.info("mission upload of %d %s items refused: %s", count, mission_type_name(mission_type), verdict)
-            return Step((self._ack(key, peer, verdict.result, mission_type),),
-                        (UploadFailed(verdict.result, str(verdict), key[0], key[1], peer),))
+            return Step((self._ack(sender, peer, verdict.result, mission_type),),
+                        (UploadFailed(verdict.result, str(verdict), sender.system, sender.component, peer,
+                                      sender.address),))
         if count == 0:  # an empty upload is a clear
-            return self._replace(MissionPlan(mission_type=mission_type), key, peer, now_s, count=0)
-        up = _Upload(key=key, peer=peer, mission_type=mission_type, count=count)
+            return self._replace(MissionPlan(mission_type=mission_type), sender, peer, now_s, count=0)
+        up = _Upload(owner=sender, peer=peer, mission_type=mission_type, count=count)
         self._upload = up
-        log.info("mission upload of %d items from %s/%s", count, key[0], key[1])
+        log.info("mission upload of %d items from %s", count, sender)
         return Step((self._request(up, now_s),))
 
-    def _on_item(self, msg, now_s: float, peer) -> Step:
-        key = _source(msg)
+    def _on_item(self, msg, sender: Sender, now_s: float, peer) -> Step:
         up = self._upload
         seq = int(msg.seq)
-        if up is None or up.key != key:
-            return self._after_upload_item(key, seq, peer)
+        if up is None or up.owner != sender:
+            step = self._after_upload_item(sender, seq, peer)
+            if up is not None and not step.messages:
+                return self._ignored(up, sender, f"item {seq}")
+            return step
         if _mission_type(msg) != up.mission_type:
             log.debug("item for mission type %d during a %d upload dropped", _mission_type(msg), up.mission_type)
             return NOTHING
@@ -523,7 +589,7 @@ class VehicleMissionServer:
             return Step((self._request(up, now_s),))
         verdict = self._validator.validate(up.items)
         if not verdict.accepted:
-            log.info("mission upload from %s/%s refused: %s", key[0], key[1], verdict)
+            log.info("mission upload from %s refused: %s", sender, verdict)
             return self._end_upload(up, verdict.result, now_s, reason=str(verdict))
         try:
             plan = MissionPlan.from_wire(up.items, up.mission_type)
@@ -531,113 +597,117 @@ class VehicleMissionServer:
             log.error("validated plan could not be built: %s", exc)
             return self._end_upload(up, mavlink.MAV_MISSION_ERROR, now_s, reason=str(exc))
         self._upload = None
-        return self._replace(plan, key, peer or up.peer, now_s, count=up.count)
+        return self._replace(plan, sender, peer or up.peer, now_s, count=up.count)
 
-    def _after_upload_item(self, key: tuple[int, int], seq: int, peer) -> Step:
-        """An item outside an upload: answer a re-sent final item with the final ACK again."""
-        done = self._finished.get(key)
+    def _after_upload_item(self, sender: Sender, seq: int, peer) -> Step:
+        """An item outside the sender's own upload: a re-sent final item gets the final ACK again,
+        from the memo of THAT sender's last upload (never another's, even with the same ids)."""
+        done = self._finished.get(sender)
         if done is None:
             return NOTHING  # stray (late duplicate, or an upload we never started): ignore
         if done.result == ACCEPTED and seq == done.count - 1:
-            return Step((self._ack(key, peer, ACCEPTED, done.mission_type, done.opaque_id),))
+            return Step((self._ack(sender, peer, ACCEPTED, done.mission_type, done.opaque_id),))
         if done.result != ACCEPTED and seq < done.count:
-            return Step((self._ack(key, peer, done.result, done.mission_type),))
+            return Step((self._ack(sender, peer, done.result, done.mission_type),))
         return NOTHING
 
     def _end_upload(self, up: _Upload, result: int, now_s: float, *, reason: str, timed_out: bool = False) -> Step:
         self._upload = None
-        self._finished[up.key] = _Finished(up.count, result, up.mission_type, 0, now_s + self._timeouts.session_expiry_s)
-        return Step((self._ack(up.key, up.peer, result, up.mission_type),),
-                    (UploadFailed(None if timed_out else result, reason, up.key[0], up.key[1], up.peer),))
+        self._finished[up.owner] = _Finished(up.count, result, up.mission_type, 0,
+                                             now_s + self._timeouts.session_expiry_s)
+        return Step((self._ack(up.owner, up.peer, result, up.mission_type),),
+                    (UploadFailed(None if timed_out else result, reason, up.owner.system, up.owner.component, up.peer,
+                                  up.owner.address),))
 
-    def _replace(self, plan: MissionPlan, key: tuple[int, int], peer, now_s: float, *, count: int) -> Step:
+    def _replace(self, plan: MissionPlan, sender: Sender, peer, now_s: float, *, count: int) -> Step:
         previous = self._plan
         self._plan = plan
         self._current_seq = 0
-        self._finished[key] = _Finished(count, ACCEPTED, plan.mission_type, plan.opaque_id,
-                                        now_s + self._timeouts.session_expiry_s)
-        event = PlanAccepted(plan, previous, key[0], key[1], peer)
-        log.info("mission plan of %d items accepted from %s/%s (opaque_id 0x%08x)", len(plan), key[0], key[1],
-                 plan.opaque_id)
+        self._finished[sender] = _Finished(count, ACCEPTED, plan.mission_type, plan.opaque_id,
+                                           now_s + self._timeouts.session_expiry_s)
+        event = PlanAccepted(plan, previous, sender.system, sender.component, peer, sender.address)
+        log.info("mission plan of %d items accepted from %s (opaque_id 0x%08x)", len(plan), sender, plan.opaque_id)
         if self._on_plan_accepted is not None:
             try:
                 self._on_plan_accepted(event)
             except Exception:  # the plan is accepted in memory either way; persistence is the caller's
                 log.exception("on_plan_accepted callback failed")
-        return Step((self._ack(key, peer, ACCEPTED, plan.mission_type, plan.opaque_id),), (event,))
+        return Step((self._ack(sender, peer, ACCEPTED, plan.mission_type, plan.opaque_id),), (event,))
 
     def _snapshot(self, mission_type: int) -> MissionPlan:
         return self._plan if mission_type == MISSION_TYPE_MISSION else _empty_plan(mission_type)
 
-    def _on_request_list(self, msg, now_s: float, peer) -> Step:
-        key = _source(msg)
+    def _on_request_list(self, msg, sender: Sender, now_s: float, peer) -> Step:
         mission_type = _mission_type(msg)
         events: tuple = ()
         up = self._upload
-        if up is not None and up.key == key:  # the uploader changed its mind
+        if up is not None and up.owner == sender:  # the uploader changed its mind
             self._upload = None
-            events = (UploadFailed(CANCELLED, "superseded by a download", key[0], key[1], peer),)
+            events = (UploadFailed(CANCELLED, "superseded by a download", sender.system, sender.component, peer,
+                                   sender.address),)
         if mission_type not in (MISSION_TYPE_MISSION, MISSION_TYPE_FENCE, MISSION_TYPE_RALLY):
-            return Step((self._ack(key, peer, UNSUPPORTED, mission_type),), events)
+            return Step((self._ack(sender, peer, UNSUPPORTED, mission_type),), events)
         # FENCE and RALLY are not stored: an empty plan, so a GCS asking for them does not hang.
+        # Anyone else may download meanwhile: from the accepted plan, never the partial upload.
         plan = self._snapshot(mission_type)
-        self._downloads[key] = _DownloadSession(plan, peer, now_s + self._timeouts.session_expiry_s)
+        self._downloads[sender] = _DownloadSession(plan, peer, now_s + self._timeouts.session_expiry_s)
         opaque = plan.opaque_id if mission_type == MISSION_TYPE_MISSION else 0
-        msg_out = mission_count_message(target_system=key[0], target_component=key[1], count=len(plan),
-                                        mission_type=mission_type, opaque_id=opaque)
-        return Step((Outgoing(msg_out, key[0], key[1], peer),), events)
+        msg_out = mission_count_message(target_system=sender.system, target_component=sender.component,
+                                        count=len(plan), mission_type=mission_type, opaque_id=opaque)
+        return Step((Outgoing(msg_out, sender.system, sender.component, peer),), events)
 
-    def _on_request(self, msg, now_s: float, peer) -> Step:
-        key = _source(msg)
+    def _on_request(self, msg, sender: Sender, now_s: float, peer) -> Step:
         mission_type = _mission_type(msg)
-        session = self._downloads.get(key)
+        session = self._downloads.get(sender)  # the sender's own snapshot, never another's
         if session is not None and session.plan.mission_type == mission_type:
             plan = session.plan
             session.expires_s = now_s + self._timeouts.session_expiry_s
         elif mission_type in (MISSION_TYPE_MISSION, MISSION_TYPE_FENCE, MISSION_TYPE_RALLY):
             plan = self._snapshot(mission_type)  # a request without MISSION_REQUEST_LIST first
         else:
-            return Step((self._ack(key, peer, UNSUPPORTED, mission_type),))
+            return Step((self._ack(sender, peer, UNSUPPORTED, mission_type),))
         seq = int(msg.seq)
         if not 0 <= seq < len(plan):
-            self._downloads.pop(key, None)
-            return Step((self._ack(key, peer, INVALID_SEQUENCE, mission_type),))
+            self._downloads.pop(sender, None)
+            return Step((self._ack(sender, peer, INVALID_SEQUENCE, mission_type),))
         wire = plan.wire_items[seq]
         current = 1 if mission_type == MISSION_TYPE_MISSION and seq == self._current_seq else 0
         # MISSION_ITEM_INT also for a legacy MISSION_REQUEST (the spec's rule).
-        item = wire.replace(current=current).to_message(target_system=key[0], target_component=key[1])
-        return Step((Outgoing(item, key[0], key[1], peer),))
+        item = wire.replace(current=current).to_message(target_system=sender.system, target_component=sender.component)
+        return Step((Outgoing(item, sender.system, sender.component, peer),))
 
-    def _on_ack(self, msg, now_s: float, peer) -> Step:
-        key = _source(msg)
+    def _on_ack(self, msg, sender: Sender, now_s: float, peer) -> Step:
         up = self._upload
-        if up is not None and up.key == key:
+        if up is not None and up.owner == sender:
             if msg.type == ACCEPTED:
                 return NOTHING  # e.g. the late final ACK of an earlier download: not a cancel
-            log.info("mission upload from %s/%s ended by the ground station (%s); old plan kept",
-                     key[0], key[1], mission_result_name(msg.type))
+            log.info("mission upload from %s ended by the ground station (%s); old plan kept",
+                     sender, mission_result_name(msg.type))
             self._upload = None
-            return Step((), (UploadFailed(msg.type, "ended by the ground station", key[0], key[1], peer),))
-        self._downloads.pop(key, None)  # a download finished (or was cancelled) by its requester
+            return Step((), (UploadFailed(msg.type, "ended by the ground station", sender.system, sender.component,
+                                          peer, sender.address),))
+        # A download finished (or was cancelled) by its requester: only the sender's own session.
+        if self._downloads.pop(sender, None) is None and up is not None and msg.type != ACCEPTED:
+            return self._ignored(up, sender, f"ACK {mission_result_name(msg.type)}")  # not the owner's cancel
         return NOTHING
 
-    def _on_clear_all(self, msg, now_s: float, peer) -> Step:
-        key = _source(msg)
+    def _on_clear_all(self, msg, sender: Sender, now_s: float, peer) -> Step:
         mission_type = _mission_type(msg)
         up = self._upload
-        if up is not None and up.key != key:
-            return Step((self._ack(key, peer, DENIED, mission_type),))
+        if up is not None and up.owner != sender:
+            log.info("MISSION_CLEAR_ALL from %s refused: upload by %s in progress", sender, up.owner)
+            return Step((self._ack(sender, peer, DENIED, mission_type),))
         if mission_type in (MISSION_TYPE_MISSION, MISSION_TYPE_ALL):
             self._upload = None
-            self._downloads.pop(key, None)
-            step = self._replace(EMPTY_PLAN, key, peer, now_s, count=0)
+            self._downloads.pop(sender, None)
+            step = self._replace(EMPTY_PLAN, sender, peer, now_s, count=0)
             if mission_type == MISSION_TYPE_ALL:  # the ACK echoes the type that was asked for
-                ack = self._ack(key, peer, ACCEPTED, MISSION_TYPE_ALL, EMPTY_PLAN.opaque_id)
+                ack = self._ack(sender, peer, ACCEPTED, MISSION_TYPE_ALL, EMPTY_PLAN.opaque_id)
                 step = Step((ack,), step.events)
             return step
         if mission_type in (MISSION_TYPE_FENCE, MISSION_TYPE_RALLY):
-            return Step((self._ack(key, peer, ACCEPTED, mission_type),))  # nothing stored, nothing to clear
-        return Step((self._ack(key, peer, UNSUPPORTED, mission_type),))
+            return Step((self._ack(sender, peer, ACCEPTED, mission_type),))  # nothing stored, nothing to clear
+        return Step((self._ack(sender, peer, UNSUPPORTED, mission_type),))
 
 
 # --- the ground-station side ------------------------------------------------------------------------------------

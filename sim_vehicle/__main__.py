@@ -10,6 +10,9 @@ Once the socket is bound, exactly one line goes to stdout:
 The vehicle measures the world (``--world-error-m``, ``--world``; :mod:`sim_vehicle.world`), not
 the map the autopilot flies with; ``--map`` stays the frame of positions and the start pose.
 
+It serves one autopilot address, ``--autopilot`` or the first one heard, and ignores every other
+(:mod:`sim_vehicle.peer_lock`); only a session start from that autopilot resets the simulation.
+
 Logs go to stderr. SIGINT / SIGTERM stop the server cleanly (exit status 0).
 The wire protocol is ``docs/sitl-protocol.md``.
 """
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import ipaddress
 import logging
 import math
 import re
@@ -41,6 +45,7 @@ from mission.flight_profile import TABLE1_SAMPLE_TIME_S
 from mission.maps import BUILTIN_MAPS, load_map
 from sim_vehicle.dynamics import LauvParams, LauvState
 from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig, seed_streams
+from sim_vehicle.peer_lock import DEFAULT_TAKEOVER_AFTER_S, PeerLockParams
 from sim_vehicle.sensors import ImuNoise, SonarParams, table1_imu
 from sim_vehicle.server import BoundServer, Mode, ServerConfig, is_loopback_host, serve
 from sim_vehicle.world import WorldParams, load_world, make_world, world_difference_m
@@ -54,6 +59,9 @@ DEFAULT_START_EN_M: dict[str, tuple[float, float]] = {"toy": TOY_START_EN_M, "sa
 DEFAULT_HEADING_DEG = 90.0  # east = the paper's theta = 0
 MAX_DT_S = 60.0
 _LISTEN_RE = re.compile(r"^udp://(?:\[(?P<v6>[^\]]+)\]|(?P<host>[^:/\[\]]+)):(?P<port>\d{1,5})$")
+# --autopilot: HOST:PORT, [V6]:PORT, optionally as udp://...; an IP literal or localhost (the lock
+# compares addresses, so a name would need a resolution the simulator does not do).
+_PEER_RE = re.compile(r"^(?:udp://)?(?:\[(?P<v6>[^\]]+)\]|(?P<host>[^:/\[\]]+)):(?P<port>\d{1,5})$")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -109,6 +117,32 @@ def _listen(text: str) -> Listen:
     return Listen(host=m["v6"] or m["host"], port=port)
 
 
+def _peer(text: str) -> tuple[str, int]:
+    m = _PEER_RE.match(text.strip())
+    if m is None:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT (e.g. 127.0.0.1:14600 or [::1]:14600), got {text!r}")
+    host, port = m["v6"] or m["host"], int(m["port"])
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in 1..65535 (the autopilot's own sending port), got {port}")
+    if host.lower() == "localhost":
+        host = "127.0.0.1"
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{host!r} is not an IP address (or localhost)") from None
+    return (host, port)
+
+
+def _ip_version(host: str) -> int | None:
+    """4 or 6 for an IP literal (localhost = 4, as it is bound); None for anything else."""
+    if host.lower() == "localhost":
+        return 4
+    try:
+        return ipaddress.ip_address(host).version
+    except ValueError:
+        return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="lauv-sim",
@@ -124,7 +158,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", type=_listen, default=Listen(host="127.0.0.1", port=0), metavar="udp://HOST:PORT",
                    help="address to bind (default udp://127.0.0.1:0, port 0 = chosen by the OS); "
                         "non-loopback hosts are refused unless --allow-remote")
-    p.add_argument("--allow-remote", action="store_true", help="allow --listen on a non-loopback address")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow --listen (and --autopilot) on a non-loopback address")
+    p.add_argument("--autopilot", type=_peer, default=None, metavar="HOST:PORT",
+                   help="serve only the autopilot sending from this address (its port, not ours), for good; "
+                        "default: the first address that sends a valid command. Loopback unless --allow-remote")
+    p.add_argument("--takeover-after-s", type=_positive, default=None, metavar="SECONDS",
+                   help="after the served autopilot has been silent this long (wall time), a session start from "
+                        f"another address may take the simulator over (default {DEFAULT_TAKEOVER_AFTER_S:g}; "
+                        "not with --autopilot, which is never taken over)")
     p.add_argument("--sysid", type=_int_in(1, 255), default=1, metavar="N",
                    help="MAVLink system id the simulator sends with (component 200, IMU) (default 1)")
     p.add_argument("--seed", type=_int_in(0, 2**63 - 1), default=0, metavar="N",
@@ -212,9 +254,11 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
     max_depth_m = LauvParams().max_depth_m
     if a.start_depth > max_depth_m:
         parser.error(f"argument --start-depth: must be <= {max_depth_m:g} m (the LAUV rating), got {a.start_depth:g}")
+    peer_lock = _peer_lock_params(parser, a)
     try:
         server = ServerConfig(
-            host=a.listen.host, port=a.listen.port, mode=mode, speedup=speedup, allow_remote=a.allow_remote
+            host=a.listen.host, port=a.listen.port, mode=mode, speedup=speedup, allow_remote=a.allow_remote,
+            peer_lock=peer_lock,
         )
     except ValueError as exc:
         parser.error(f"argument --listen/--speedup: {exc}")
@@ -248,6 +292,26 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
         server=server,
         log_level=a.log_level,
     )
+
+
+def _peer_lock_params(parser: argparse.ArgumentParser, a: argparse.Namespace) -> PeerLockParams:
+    """--autopilot / --takeover-after-s -> PeerLockParams; refused here, before anything is bound."""
+    if a.autopilot is None:
+        takeover = a.takeover_after_s if a.takeover_after_s is not None else DEFAULT_TAKEOVER_AFTER_S
+        return PeerLockParams(takeover_after_s=takeover)
+    if a.takeover_after_s is not None:
+        parser.error("argument --takeover-after-s: not allowed with --autopilot (a pinned autopilot is never "
+                     "taken over)")
+    host, port = a.autopilot
+    if not a.allow_remote and not is_loopback_host(host):
+        parser.error(f"argument --autopilot: {host} is not a loopback address; "
+                     "the simulator only serves a loopback autopilot unless --allow-remote is given")
+    listen_version, peer_version = _ip_version(a.listen.host), _ip_version(host)
+    # An IPv4 autopilot cannot reach an IPv6 socket (or the reverse), except a dual-stack "::".
+    if listen_version is not None and listen_version != peer_version and a.listen.host != "::":
+        parser.error(f"argument --autopilot: an IPv{peer_version} address cannot reach a simulator listening on "
+                     f"{a.listen.host} (IPv{listen_version})")
+    return PeerLockParams(pinned=(host, port))
 
 
 def theta_from_heading_deg(heading_deg: float) -> float:

@@ -19,7 +19,9 @@ Sim -> autopilot, one datagram per physics step, in this order:
 
 Autopilot -> sim: ``HIL_ACTUATOR_CONTROLS`` with controls[0] = thrust / 10 N, controls[1] = FRD yaw
 torque / 10 N m, controls[2] = commanded depth / 100 m, controls[15] = frame counter, flags bit 0 =
-lockstep.
+lockstep; to start a new session (the only way to reset the simulation) flags also has
+``SESSION_START_FLAG`` and controls[14] = a session id, acknowledged by a ``COMMAND_ACK``
+(``SESSION_START_COMMAND``) echoing the id in ``result_param2`` in front of the reply's frame.
 
 pymavlink's generated dialect class is used directly (it is sans-I/O: ``msg.pack(mav)``,
 ``mav.parse_buffer(data)``); ``mavutil`` is not. Note that ``msg.pack`` does not advance the
@@ -63,6 +65,20 @@ CONTROL_DEPTH = 2
 CONTROL_FRAME_COUNTER = 15
 FRAME_COUNTER_MAX = 2**24  # float32 holds every integer up to here exactly
 LOCKSTEP_FLAG = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # 1
+
+# --- the session start (docs/sitl-protocol.md, "Sessions") -------------------------------------------
+# A HIL_ACTUATOR_CONTROLS with this flag asks the simulator for a new session (lockstep: the world
+# back to t = 0) before its command acts; controls[CONTROL_SESSION_ID] carries the session id. It
+# rides in the command itself so that the autopilot's datagram stays ONE MAVLink packet (a .tlog
+# record is one packet; the autopilot logs each datagram it sends as one). Bit 32: clear of the
+# low bits where MAVLink defines HIL_ACTUATOR_CONTROLS_FLAGS (LOCKSTEP = 1 so far).
+SESSION_START_FLAG = 1 << 32
+CONTROL_SESSION_ID = 14  # an unused control; float32 holds every id up to SESSION_ID_MAX exactly
+SESSION_ID_MAX = 2**24
+# The acknowledgement is a COMMAND_ACK for this command id (the common dialect reserves
+# MAV_CMD_USER_1..5 for private commands), the session id echoed in result_param2.
+MSG_ID_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK  # 77
+SESSION_START_COMMAND = mavlink.MAV_CMD_USER_1  # 31010
 
 # --- physical constants of the sensor encodings ---------------------------------------------------
 SEA_LEVEL_PRESSURE_HPA = 1013.25
@@ -492,12 +508,17 @@ def encode_actuator_command(
     *,
     mav: MAVLink,
     base_mode: int = 0,
+    session_start: int | None = None,
 ) -> bytes:
     """One packed HIL_ACTUATOR_CONTROLS (controls clamped to the contract's ranges).
 
     ``time_usec`` = the time_usec of the last sensor frame consumed; ``base_mode`` is
-    informational. Raises ValueError for a non-finite command or a counter outside [0, 2^24].
+    informational. ``session_start`` = a session id in [1, 2^24]: the command also starts that
+    session (:data:`SESSION_START_FLAG`). Raises ValueError for a non-finite command, a counter
+    outside [0, 2^24] or a bad session id.
     """
+    if session_start is not None:
+        _check_session_id(session_start)
     values = (cmd.thrust_n, cmd.yaw_torque_n_m, cmd.depth_cmd_m)
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"command must be finite, got {cmd!r}")
@@ -511,11 +532,15 @@ def encode_actuator_command(
     controls[CONTROL_YAW_TORQUE] = _clamp(-cmd.yaw_torque_n_m / YAW_TORQUE_SCALE_N_M, -1.0, 1.0)
     controls[CONTROL_DEPTH] = _clamp(cmd.depth_cmd_m / DEPTH_SCALE_M, 0.0, 1.0)
     controls[CONTROL_FRAME_COUNTER] = float(frame_counter)
+    flags = LOCKSTEP_FLAG if lockstep else 0
+    if session_start is not None:
+        controls[CONTROL_SESSION_ID] = float(session_start)
+        flags |= SESSION_START_FLAG
     msg = mavlink.MAVLink_hil_actuator_controls_message(
         time_usec=time_usec,
         controls=controls,
         mode=base_mode & 0xFF,
-        flags=LOCKSTEP_FLAG if lockstep else 0,
+        flags=flags,
     )
     return _pack(mav, msg)
 
@@ -547,6 +572,46 @@ def decode_actuator_command(msg: MAVLinkMessage) -> tuple[ActuatorCommand, int, 
         depth_cmd_m=_clamp(float(controls[CONTROL_DEPTH]), 0.0, 1.0) * DEPTH_SCALE_M,
     )
     return cmd, int(counter_f), bool(msg.flags & LOCKSTEP_FLAG)
+
+
+# --- session start / acknowledgement ------------------------------------------------------------------
+def decode_session_start(msg: MAVLinkMessage) -> int | None:
+    """The session id a HIL_ACTUATOR_CONTROLS starts; None without :data:`SESSION_START_FLAG` (or
+    for another message). Raises :class:`CodecError` when the flag is set but
+    controls[CONTROL_SESSION_ID] is not an integer in [1, 2^24]."""
+    if msg.get_msgId() != MSG_ID_HIL_ACTUATOR_CONTROLS or not int(msg.flags) & SESSION_START_FLAG:
+        return None
+    value = float(msg.controls[CONTROL_SESSION_ID])
+    if not math.isfinite(value) or value != int(value) or not 1 <= value <= SESSION_ID_MAX:
+        raise CodecError(
+            f"session start with controls[{CONTROL_SESSION_ID}] = {value!r}: not a session id in [1, 2^24]"
+        )
+    return int(value)
+
+
+def encode_session_ack(
+    session_id: int, *, mav: MAVLink, target_system: int, target_component: int,
+    result: int = mavlink.MAV_RESULT_ACCEPTED,
+) -> bytes:
+    """One packed COMMAND_ACK for a session start: ``result_param2`` echoes the session id, so a
+    stale acknowledgement (of an earlier session) cannot be mistaken for this one's."""
+    _check_session_id(session_id)
+    msg = mavlink.MAVLink_command_ack_message(
+        SESSION_START_COMMAND, result, 0, session_id, target_system, target_component
+    )
+    return _pack(mav, msg)
+
+
+def decode_session_ack(msg: MAVLinkMessage) -> tuple[int, int] | None:
+    """(session id, MAV_RESULT) of a session-start COMMAND_ACK; None for any other message."""
+    if msg.get_msgId() != MSG_ID_COMMAND_ACK or msg.command != SESSION_START_COMMAND:
+        return None
+    return int(msg.result_param2), int(msg.result)
+
+
+def _check_session_id(session_id: int) -> None:
+    if isinstance(session_id, bool) or not isinstance(session_id, int) or not 1 <= session_id <= SESSION_ID_MAX:
+        raise ValueError(f"session_id must be an integer in [1, {SESSION_ID_MAX}], got {session_id!r}")
 
 
 # --- datagram parsing ---------------------------------------------------------------------------

@@ -8,8 +8,14 @@ actuator command (``docs/sitl-protocol.md``):
 - counter > last: a new command, step the physics once with it, remember the reply, return it;
 - counter == last: a retransmission (the reply was lost), return the remembered reply unchanged,
   do not step again;
-- counter < last: the autopilot restarted, reset the simulation to its initial state, its seed and
-  time 0, then handle the counter as a fresh simulation would (step, unless the counter is 0).
+- counter < last: stale (a late copy, or an autopilot that restarted without saying so): ignored,
+  no step and no reply. A low counter alone never resets anything: one stray datagram with
+  counter 1 used to throw the world back to t = 0 mid-flight.
+
+Resetting takes an explicit session start (:meth:`LockstepMachine.start_session`; on the wire a
+flag and an id in the command, ``docs/sitl-protocol.md`` "Sessions"): a new session id resets the simulation to
+its initial state, its seed and time 0 and the counter to 0; the current session's id again is a
+retransmission of the request and changes nothing.
 
 A fresh machine behaves as if it had seen counter 0 with the initial frame (time 0, no step) as
 its reply: so counter 0 returns that frame, and so does a refused command before any step.
@@ -18,7 +24,12 @@ Time is absolute: ``time_usec = steps * dt_usec`` in integers, never a float sum
 of received packets (ArduPilot's JSBSim SITL drifted 9 s by counting, issue 10612).
 
 Free-running mode: :meth:`LockstepMachine.latch` only records the newest command and
-:meth:`LockstepMachine.tick` steps with it, on whatever timer the I/O shell runs.
+:meth:`LockstepMachine.tick` steps with it, on whatever timer the I/O shell runs; a session start
+there restarts the counter but not the physics (a real vehicle keeps moving while its computer
+reboots).
+
+Who may send commands at all is not decided here: that is the server's peer lock
+(:mod:`sim_vehicle.peer_lock`).
 
 The vehicle's sonar and GPS use ``SimConfig.world`` (the simulator's own
 seafloor, :mod:`sim_vehicle.world`) when one is given; ``SimConfig.bathymetry`` (the map the
@@ -144,6 +155,12 @@ class FrameSimulator:
         return self._config
 
     @property
+    def mav(self) -> hil_codec.MAVLink:
+        """The link's encoder (the simulator's identity and sequence): for any other message the
+        simulator sends, e.g. a session start's COMMAND_ACK."""
+        return self._mav
+
+    @property
     def steps(self) -> int:
         return self._steps
 
@@ -249,9 +266,14 @@ class FrameSimulator:
 class LockstepEvent(enum.Enum):
     STEPPED = "stepped"  # a new counter: the physics advanced one dt
     RETRANSMITTED = "retransmitted"  # same counter (or a refused command): last reply re-sent
-    RESET = "reset"  # a lower counter: the simulation restarted from its initial state
+    STALE = "stale"  # a lower counter: ignored (no step, no reply; only a session start resets)
     LATCHED = "latched"  # free-running: the command will be used by the next ticks
     IGNORED = "ignored"  # free-running: a duplicate counter
+
+
+class SessionEvent(enum.Enum):
+    STARTED = "started"  # a new session id: counter back to 0 (lockstep: the world back to t = 0)
+    DUPLICATE = "duplicate"  # the current session's id again (the request was resent): no change
 
 
 @dataclass(frozen=True)
@@ -268,6 +290,7 @@ class LockstepMachine:
         self._last_counter = 0
         self._last_reply: bytes | None = None  # None = the initial frame, made when first needed
         self._latest_cmd = sim.idle_command
+        self._session_id: int | None = None  # None: no session started (a fresh simulator)
 
     @property
     def last_counter(self) -> int:
@@ -285,24 +308,41 @@ class LockstepMachine:
     def simulator(self) -> FrameSimulator:
         return self._sim
 
+    @property
+    def session_id(self) -> int | None:
+        return self._session_id
+
+    def start_session(self, session_id: int, *, reset_world: bool = True) -> SessionEvent:
+        """An explicit session start: a new id restarts the counter and, with ``reset_world``
+        (lockstep), resets the simulation (:meth:`reset`); the current id again changes nothing,
+        so a retransmitted request cannot reset a session that has moved on."""
+        if session_id == self._session_id:
+            return SessionEvent.DUPLICATE
+        self._session_id = session_id
+        if reset_world:
+            self.reset()
+        else:
+            self._last_counter = 0  # free-running: the vehicle keeps moving; only the count restarts
+        return SessionEvent.STARTED
+
+    def end_session(self) -> None:
+        """Forget the session id (the peer changed: its ids are not comparable with the old one's)."""
+        self._session_id = None
+
     def on_command(self, cmd: ActuatorCommand, frame_counter: int) -> Reply:
-        """Lockstep: one actuator command in, the datagram to send back out."""
+        """Lockstep: one actuator command in, the datagram to send back out (None: stale)."""
         if frame_counter < 0:
             raise ValueError(f"frame_counter must be >= 0, got {frame_counter}")
-        event = LockstepEvent.STEPPED
         if frame_counter < self._last_counter:
-            self.reset()
-            event = LockstepEvent.RESET
+            return Reply(None, LockstepEvent.STALE)
         if frame_counter == self._last_counter:
-            # Same counter: never step twice for one command. (After a reset to counter 0 this
-            # returns the initial frame: a fresh simulation has "seen" counter 0.)
-            if event is LockstepEvent.STEPPED:
-                event = LockstepEvent.RETRANSMITTED
-            return Reply(self.last_reply(), event)
+            # Same counter: never step twice for one command. (At counter 0 this is the initial
+            # frame: a fresh or just-reset simulation has "seen" counter 0.)
+            return Reply(self.last_reply(), LockstepEvent.RETRANSMITTED)
         self._last_counter = frame_counter
         self._latest_cmd = cmd
         self._last_reply = self._sim.step(cmd)
-        return Reply(self._last_reply, event)
+        return Reply(self._last_reply, LockstepEvent.STEPPED)
 
     def on_refused(self) -> Reply:
         """A command that could not be used (e.g. NaN): treat it as a retransmission."""
@@ -324,10 +364,12 @@ class LockstepMachine:
     def latch(self, cmd: ActuatorCommand, frame_counter: int) -> Reply:
         """Free-running: remember ``cmd`` for the next ticks (no physics step here).
 
-        A lower counter means the autopilot restarted; free-running mode models a vehicle that
-        keeps moving while its computer reboots, so the physics is NOT reset, the counter just
-        restarts from there. A repeated counter is a duplicate and changes nothing.
+        A repeated counter is a duplicate and a lower one stale: neither changes anything. An
+        autopilot that restarts says so with a session start (``start_session(...,
+        reset_world=False)``: the counter restarts, the vehicle keeps moving).
         """
+        if frame_counter < self._last_counter:
+            return Reply(None, LockstepEvent.STALE)
         if frame_counter == self._last_counter:
             return Reply(None, LockstepEvent.IGNORED)
         self._last_counter = frame_counter

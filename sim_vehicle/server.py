@@ -1,9 +1,15 @@
 """The UDP shell around the lockstep machine: ``lauv-sim``'s network side.
 
-One asyncio datagram endpoint. Every datagram is parsed on its own (a datagram is a complete
-unit; see :func:`sim_vehicle.hil_codec.parse_datagram`); each HIL_ACTUATOR_CONTROLS in it is
-decoded and handed to the :class:`~sim_vehicle.lockstep.LockstepMachine`, and the reply goes to the
-sender of that message (the latest autopilot address seen). Everything else is logged
+One asyncio datagram endpoint. Every datagram is first screened by its sender
+(:class:`~sim_vehicle.peer_lock.PeerLock`): the simulator serves ONE autopilot address, the first
+that sends a valid HIL_ACTUATOR_CONTROLS or session start (or the ``--autopilot`` one), and a
+datagram from any other address is dropped unparsed, counted and logged at a bounded rate: it
+neither steps, resets nor gets an answer. The served peer's datagrams are parsed on their own (a
+datagram is a complete unit; see :func:`sim_vehicle.hil_codec.parse_datagram`): each
+HIL_ACTUATOR_CONTROLS is decoded, its session start (``SESSION_START_FLAG``) if any is applied
+first, and its command handed to the :class:`~sim_vehicle.lockstep.LockstepMachine`; the reply
+goes back to the peer, led by the session's COMMAND_ACK when the command carried a session
+start. Everything else is logged
 (rate-limited, so a flood cannot flood the log) and ignored: malformed or truncated datagrams,
 unknown message ids, messages addressed to another system. Nothing a peer sends can stop the
 server; only SIGINT/SIGTERM (or the ``stop`` event) do.
@@ -13,8 +19,8 @@ Modes:
 - lockstep (default): physics advances only on a new frame counter; ``speedup`` > 0 caps the pace
   at that many times real time by holding each reply until its wall-clock slot (0 = reply at once);
 - realtime: a timer steps the physics every ``dt / speedup`` seconds of wall time with the latest
-  command and sends each frame to the latest autopilot address. The clock starts with the first
-  valid actuator message (until then nobody would receive the frames).
+  command and sends each frame to the served autopilot. The clock starts with the first valid
+  actuator message (until then nobody would receive the frames).
 """
 
 from __future__ import annotations
@@ -25,10 +31,11 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from sim_vehicle import hil_codec
-from sim_vehicle.lockstep import LockstepEvent, LockstepMachine
+from sim_vehicle.lockstep import LockstepEvent, LockstepMachine, SessionEvent
+from sim_vehicle.peer_lock import Address, Admission, PeerLock, PeerLockParams, Screen, format_peer
 
 from mission.link_url import is_loopback_host
 from mission.ratelimit import RateLimitedLog
@@ -38,14 +45,10 @@ from telemetry.publisher import TelemetryPublisher
 
 log = logging.getLogger(__name__)
 
-Address = tuple  # (host, port) or (host, port, flowinfo, scope_id)
-
 
 class Mode(enum.Enum):
     LOCKSTEP = "lockstep"
     REALTIME = "realtime"
-
-
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,6 +59,7 @@ class ServerConfig:
     speedup: float = 0.0  # lockstep: at most this x real time (0 = unpaced); realtime: this x real time
     allow_remote: bool = False
     log_interval_s: float = 5.0  # rate limit of repeated warnings
+    peer_lock: PeerLockParams = field(default_factory=PeerLockParams)  # which autopilot is served
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -72,6 +76,13 @@ class ServerConfig:
             raise ValueError("ServerConfig.speedup must be > 0 in realtime mode")
         if not self.log_interval_s >= 0:
             raise ValueError(f"ServerConfig.log_interval_s must be >= 0, got {self.log_interval_s!r}")
+        if not isinstance(self.peer_lock, PeerLockParams):
+            raise ValueError(f"ServerConfig.peer_lock must be a PeerLockParams, got {self.peer_lock!r}")
+        pinned = self.peer_lock.pinned
+        if pinned is not None and not self.allow_remote and not is_loopback_host(pinned[0]):
+            raise ValueError(
+                f"ServerConfig.peer_lock.pinned {format_peer(pinned)} is not a loopback address (allow_remote is off)"
+            )
 
     @property
     def bind_host(self) -> str:
@@ -84,19 +95,29 @@ def _format_addr(addr: Address) -> str:
 
 
 class SimProtocol(asyncio.DatagramProtocol):
-    """Datagrams in, lockstep machine, datagrams out (module docstring)."""
+    """Datagrams in, peer lock, lockstep machine, datagrams out (module docstring)."""
 
     def __init__(
-        self, machine: LockstepMachine, config: ServerConfig, sysid: int, telemetry: TelemetryPublisher | None = None
+        self,
+        machine: LockstepMachine,
+        config: ServerConfig,
+        sysid: int,
+        telemetry: TelemetryPublisher | None = None,
+        *,
+        clock_s: Callable[[], float] = time.monotonic,
     ) -> None:
         self._machine = machine
         self._telemetry = telemetry or TelemetryPublisher.disabled(system_id=sysid, role="sim")
         self._config = config
         self._sysid = sysid
+        self._clock_s = clock_s  # wall time of the peer lock's silence rule
         self._parser = hil_codec.new_parser()
         self._ratelog = RateLimitedLog(log, config.log_interval_s)
         self._transport: asyncio.DatagramTransport | None = None
-        self.peer: Address | None = None  # the sender of the latest valid actuator message
+        self._lock = PeerLock(config.peer_lock)
+        self._peer_addr: Address | None = None  # the served autopilot as the socket names it
+        self._session_ack: bytes | None = None  # the current session's COMMAND_ACK, resent byte for byte
+        self._pending_ack: bytes | None = None  # free-running: goes in front of the next frame
         self.first_command = asyncio.Event()
         # Lockstep pacing: wall-clock (loop.time()) slot of the latest reply.
         self._period_s = machine.simulator.config.dt_s / config.speedup if config.speedup > 0 else 0.0
@@ -104,6 +125,17 @@ class SimProtocol(asyncio.DatagramProtocol):
         self._pending_until_s = -math.inf
         self._flag_mismatch_logged = False
         self.frames_sent = 0
+        self.foreign_datagrams = 0  # datagrams dropped because they came from another address
+        self.sessions_started = 0
+
+    @property
+    def peer(self) -> Address | None:
+        """The served autopilot's address (as last seen on the socket); None before it is heard."""
+        return self._peer_addr
+
+    @property
+    def lock(self) -> PeerLock:
+        return self._lock
 
     # --- asyncio callbacks ---------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -122,37 +154,94 @@ class SimProtocol(asyncio.DatagramProtocol):
 
     # --- handling ------------------------------------------------------------------------------
     def _handle_datagram(self, data: bytes, addr: Address) -> None:
+        now_s = self._clock_s()
+        if self._lock.screen(addr, now_s) is Screen.FOREIGN:
+            # Dropped before parsing: a flood from elsewhere costs a dict lookup, not a parse.
+            self._ignore_foreign(addr)
+            return
         parsed = hil_codec.parse_datagram(self._parser, data)
         for err in parsed.errors:
             self._ratelog(logging.WARNING, "malformed", "ignoring malformed input from %s: %s", _format_addr(addr), err)
         for msg in parsed.messages:
             msg_id = msg.get_msgId()
-            if msg_id != hil_codec.MSG_ID_HIL_ACTUATOR_CONTROLS:
-                target = getattr(msg, "target_system", None)
-                if target not in (None, 0, self._sysid):
-                    self._ratelog(
-                        logging.DEBUG, f"target:{target}", "ignoring %s for system %s (we are %s)",
-                        msg.get_type(), target, self._sysid,
-                    )
-                else:
-                    self._ratelog(logging.DEBUG, f"id:{msg_id}", "ignoring %s (id %d)", msg.get_type(), msg_id)
+            if msg_id == hil_codec.MSG_ID_HIL_ACTUATOR_CONTROLS:
+                self._handle_actuators(msg, addr, now_s)
                 continue
-            self._handle_actuators(msg, addr)
+            target = getattr(msg, "target_system", None)
+            if target not in (None, 0, self._sysid):
+                self._ratelog(
+                    logging.DEBUG, f"target:{target}", "ignoring %s for system %s (we are %s)",
+                    msg.get_type(), target, self._sysid,
+                )
+            else:
+                self._ratelog(logging.DEBUG, f"id:{msg_id}", "ignoring %s (id %d)", msg.get_type(), msg_id)
+        if self._lock.peer is not None and not self._lock.is_peer(addr):
+            self._ignore_foreign(addr)  # parsed (it might have locked or taken over) but not served
 
-    def _handle_actuators(self, msg: hil_codec.MAVLinkMessage, addr: Address) -> None:
+    def _ignore_foreign(self, addr: Address) -> None:
+        self.foreign_datagrams += 1
+        peer = self._lock.peer
+        self._ratelog(
+            logging.WARNING, "foreign", "ignoring a datagram from %s: serving the autopilot at %s (%d ignored so far)",
+            _format_addr(addr), format_peer(peer) if peer is not None else "?", self.foreign_datagrams,
+        )
+
+    def _admitted(self, admission: Admission, addr: Address) -> None:
+        """Bookkeeping of a served message: where replies go, and the log of a new lock."""
+        if admission is Admission.LOCKED:
+            log.info("serving the autopilot at %s; datagrams from any other address are ignored", _format_addr(addr))
+        elif self._peer_addr is None:
+            log.info("autopilot at %s (%s)", _format_addr(addr), self._lock.state.value)
+        self._peer_addr = addr
+
+    def _start_session(self, session_id: int, msg: hil_codec.MAVLinkMessage, addr: Address) -> bytes:
+        """Start (or recognise) the session; return its COMMAND_ACK, built once per session so a
+        resent request is answered byte for byte like the first."""
+        lockstep = self._config.mode is Mode.LOCKSTEP
+        if self._machine.start_session(session_id, reset_world=lockstep) is SessionEvent.STARTED:
+            self.sessions_started += 1
+            self._session_ack = hil_codec.encode_session_ack(
+                session_id, mav=self._machine.simulator.mav,
+                target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent(),
+            )
+            if lockstep:
+                self._last_slot_s = -math.inf
+                log.info("session %d started by %s: simulation reset to t=0", session_id, _format_addr(addr))
+            else:
+                log.info("session %d started by %s: frame counter restarted, the vehicle keeps moving",
+                         session_id, _format_addr(addr))
+        assert self._session_ack is not None  # a DUPLICATE is of the session that built it
+        return self._session_ack
+
+    def _handle_actuators(self, msg: hil_codec.MAVLinkMessage, addr: Address, now_s: float) -> None:
+        """One HIL_ACTUATOR_CONTROLS: admit, start a session if it asks to, then the command."""
         try:
             cmd, counter, lockstep_flag = hil_codec.decode_actuator_command(msg)
+            session_id = hil_codec.decode_session_start(msg)
         except hil_codec.NonFiniteControlError as exc:
             self._ratelog(logging.WARNING, "nan", "refusing HIL_ACTUATOR_CONTROLS from %s: %s", _format_addr(addr), exc)
-            if self._config.mode is Mode.LOCKSTEP:
+            # Answered (as a retransmission) only to the served autopilot: a refused command
+            # is not valid, so it never locks, and it never starts a session.
+            if self._config.mode is Mode.LOCKSTEP and self._lock.is_peer(addr):
                 self._reply(self._machine.on_refused().datagram, addr, retransmission=True)
             return
         except hil_codec.CodecError as exc:
-            self._ratelog(logging.WARNING, "badcmd", "ignoring HIL_ACTUATOR_CONTROLS from %s: %s", _format_addr(addr), exc)
+            self._ratelog(logging.WARNING, "badcmd", "ignoring HIL_ACTUATOR_CONTROLS from %s: %s",
+                          _format_addr(addr), exc)
             return
-        if self.peer != addr:
-            log.info("autopilot at %s", _format_addr(addr))
-        self.peer = addr
+        old_peer, silent_s = self._lock.peer, self._lock.silent_for_s(now_s)
+        admission = self._lock.admit(addr, now_s, session_start=session_id is not None)
+        if not admission.served:
+            return
+        if admission is Admission.TAKEN_OVER:
+            assert old_peer is not None
+            log.warning(
+                "the autopilot at %s has been silent for %.1f s: %s takes over with a session start",
+                format_peer(old_peer), silent_s, _format_addr(addr),
+            )
+            self._machine.end_session()  # the new peer's ids say nothing about the old one's
+            self._pending_ack = None
+        self._admitted(admission, addr)
         self.first_command.set()
         expected_flag = self._config.mode is Mode.LOCKSTEP
         if lockstep_flag != expected_flag and not self._flag_mismatch_logged:
@@ -161,15 +250,34 @@ class SimProtocol(asyncio.DatagramProtocol):
                 "autopilot %s the lockstep flag but the simulator runs %s",
                 "sets" if lockstep_flag else "does not set", self._config.mode.value,
             )
+        ack = self._start_session(session_id, msg, addr) if session_id is not None else None
         if self._config.mode is Mode.REALTIME:
-            self._machine.latch(cmd, counter)
+            if ack is not None:
+                self._pending_ack = ack  # free-running: it leads the next timer frame
+            if self._machine.latch(cmd, counter).event is LockstepEvent.STALE:
+                self._log_stale(counter, addr)
             return
         reply = self._machine.on_command(cmd, counter)
-        self._publish_truth()
-        if reply.event is LockstepEvent.RESET:
-            log.info("frame counter went back to %d: autopilot restarted, simulation reset to t=0", counter)
-            self._last_slot_s = -math.inf
-        self._reply(reply.datagram, addr, retransmission=reply.event is LockstepEvent.RETRANSMITTED)
+        if reply.event is LockstepEvent.STALE or reply.datagram is None:
+            self._log_stale(counter, addr)
+            if ack is None:
+                return
+            # A late copy of the session's start: acknowledged again, with the current frame.
+            datagram, retransmission = self._machine.last_reply(), True
+        else:
+            self._publish_truth()
+            datagram, retransmission = reply.datagram, reply.event is LockstepEvent.RETRANSMITTED
+        if ack is not None:  # the acknowledgement leads the reply (HIL_SENSOR stays last)
+            datagram = ack + datagram
+        self._reply(datagram, addr, retransmission=retransmission)
+
+    def _log_stale(self, counter: int, addr: Address) -> None:
+        self._ratelog(
+            logging.WARNING, "stale",
+            "ignoring HIL_ACTUATOR_CONTROLS counter %d from %s: below the last one (%d); a late copy, or an "
+            "autopilot that restarted without a session start (docs/sitl-protocol.md, Sessions)",
+            counter, _format_addr(addr), self._machine.last_counter,
+        )
 
     def _publish_truth(self) -> None:
         """Ground truth to lauv/<id>/sim/truth when due (queued; never blocks the step)."""
@@ -230,8 +338,10 @@ class SimProtocol(asyncio.DatagramProtocol):
                 anchor = loop.time() - n * period_s
             datagram = self._machine.tick()
             self._publish_truth()
-            if self.peer is not None:
-                self._send(datagram, self.peer)
+            if self._peer_addr is not None:
+                if self._pending_ack is not None:  # a session start's acknowledgement leads the frame
+                    datagram, self._pending_ack = self._pending_ack + datagram, None
+                self._send(datagram, self._peer_addr)
 
 
 @dataclass(frozen=True)
@@ -282,4 +392,8 @@ async def serve(
             except asyncio.CancelledError:
                 pass
         transport.close()
-        log.info("stopped after %d frames sent, simulation time %.3f s", protocol.frames_sent, machine.time_usec / 1e6)
+        log.info(
+            "stopped after %d frames sent, simulation time %.3f s, %d session(s), %d datagram(s) from other "
+            "addresses ignored", protocol.frames_sent, machine.time_usec / 1e6, protocol.sessions_started,
+            protocol.foreign_datagrams,
+        )

@@ -1,4 +1,5 @@
-"""The lockstep rule in memory: new / repeated / lower frame counters, exact time, free-running."""
+"""The lockstep rule in memory: new / repeated / lower frame counters, the session start (the only
+reset), exact time, free-running."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from mission.maps import load_map
 from mission.vehicle_interface import ActuatorCommand, SensorSample
 from sim_vehicle import hil_codec, lockstep
 from sim_vehicle.dynamics import LauvState
-from sim_vehicle.lockstep import FrameSimulator, LockstepEvent, LockstepMachine, SimConfig
+from sim_vehicle.lockstep import FrameSimulator, LockstepEvent, LockstepMachine, SessionEvent, SimConfig
 
 CRUISE = ActuatorCommand(thrust_n=8.0, yaw_torque_n_m=0.5, depth_cmd_m=20.0)
 START = LauvState(
@@ -57,16 +58,37 @@ def test_repeated_counter_returns_identical_bytes_without_stepping():
     assert m.on_refused().datagram == first  # a refused (NaN) command is a retransmission too
 
 
-def test_lower_counter_resets_to_initial_state_and_time():
+def test_lower_counter_is_stale_and_changes_nothing():
+    """Issue 11: a counter of 1 mid-run used to reset the world; now it is ignored (no reply)."""
     m = machine()
+    for c in range(1, 21):
+        m.on_command(CRUISE, c)
+    state, last = m.simulator.state, m.last_reply()
+    for c in (1, 0, 19):
+        reply = m.on_command(ActuatorCommand(thrust_n=0, yaw_torque_n_m=0, depth_cmd_m=0), c)
+        assert reply.event is LockstepEvent.STALE and reply.datagram is None
+    assert m.time_usec == 2_000_000 and m.last_counter == 20 and m.simulator.state == state
+    assert m.last_reply() == last
+    assert m.on_command(CRUISE, 21).event is LockstepEvent.STEPPED and m.time_usec == 2_100_000
+
+
+def test_session_start_resets_to_initial_state_and_time():
+    m = machine()
+    assert m.session_id is None
+    assert m.start_session(7) is SessionEvent.STARTED and m.session_id == 7  # on a fresh machine: a no-op reset
     run1 = [decode(m.on_command(CRUISE, c).datagram) for c in range(1, 21)]
     assert m.simulator.state != START
-    reply = m.on_command(CRUISE, 1)
-    assert reply.event is LockstepEvent.RESET
-    assert m.time_usec == 100_000 and m.last_counter == 1
+    # The same session's request again (a resend) changes nothing.
+    assert m.start_session(7) is SessionEvent.DUPLICATE and m.time_usec == 2_000_000 and m.last_counter == 20
+    assert m.start_session(8) is SessionEvent.STARTED
+    assert m.time_usec == 0 and m.last_counter == 0 and m.simulator.state == START
+    assert decode(m.on_command(CRUISE, 0).datagram).sample.time_s == 0.0  # the initial frame again
     # Reset includes the random streams: the restarted run repeats the first one exactly.
-    run2 = [decode(reply.datagram)] + [decode(m.on_command(CRUISE, c).datagram) for c in range(2, 21)]
+    run2 = [decode(m.on_command(CRUISE, c).datagram) for c in range(1, 21)]
     assert [repr(f) for f in run2] == [repr(f) for f in run1]
+    # A new peer's ids are not comparable with the old one's: forgetting the id makes any id new.
+    m.end_session()
+    assert m.start_session(8) is SessionEvent.STARTED and m.time_usec == 0
 
 
 def test_fresh_machine_answers_counter_zero_and_refusals_with_the_initial_frame():
@@ -166,10 +188,14 @@ def test_free_running_latch_and_tick():
     frames = [decode(m.tick()) for _ in range(5)]
     assert [f.sample.time_s for f in frames] == [0.1, 0.2, 0.3, 0.4, 0.5]
     assert m.simulator.state.u_m_s > 0  # the latched thrust was used
-    # An autopilot restart in free-running mode does not teleport the vehicle.
+    # A lower counter is stale; an autopilot restart (a session start) restarts the counter but
+    # does not teleport the vehicle in free-running mode.
     assert m.latch(CRUISE, 1).event is LockstepEvent.IGNORED
     assert m.latch(ActuatorCommand(thrust_n=0, yaw_torque_n_m=0, depth_cmd_m=0), 2).event is LockstepEvent.LATCHED
+    assert m.latch(CRUISE, 1).event is LockstepEvent.STALE and m.latest_command.thrust_n == 0
+    assert m.start_session(5, reset_world=False) is SessionEvent.STARTED
     assert m.latch(CRUISE, 1).event is LockstepEvent.LATCHED and m.time_usec == 500_000
+    assert m.simulator.state.u_m_s > 0
 
 
 def test_sim_config_validation():

@@ -41,7 +41,9 @@ from mission.mission_protocol import (
     GcsMissionClient,
     OperationFinished,
     OperationResult,
+    Outgoing,
     PlanAccepted,
+    Sender,
     Step,
     UploadFailed,
     VehicleMissionServer,
@@ -412,20 +414,28 @@ class Hub:
         self.v = v
         self.vmav = M.MAVLink(None, srcSystem=1, srcComponent=1)
         self.gcs: dict[str, tuple[GcsMissionClient, M.MAVLink]] = {}
+        self.address: dict[str, tuple[str, int] | None] = {}
         self.inbox: dict[str, list] = {}
+        self.events: list[object] = []
         self.now_s = 0.0
 
-    def add(self, name: str, sysid: int, compid: int) -> GcsMissionClient:
+    def add(self, name: str, sysid: int, compid: int, address: tuple[str, int] | None = None) -> GcsMissionClient:
         client = GcsMissionClient(target_system=1, sysid=sysid, compid=compid)
         self.gcs[name] = (client, M.MAVLink(None, srcSystem=sysid, srcComponent=compid))
+        self.address[name] = address
         self.inbox[name] = []
         return client
+
+    def send(self, name: str, *messages: M.MAVLink_message) -> None:
+        """Raw messages from ``name`` (a ground station that does not follow the protocol)."""
+        self.to_vehicle(name, Step(tuple(Outgoing(m, 1, 1) for m in messages)))
 
     def to_vehicle(self, name: str, step: Step) -> None:
         _, mav = self.gcs[name]
         for out in step.messages:
             [msg] = parse_datagram(new_parser(), out.message.pack(mav))[0]
-            reply = self.v.receive(msg, now_s=self.now_s, peer=name)
+            reply = self.v.receive(msg, now_s=self.now_s, peer=name, address=self.address[name])
+            self.events.extend(reply.events)
             for r in reply.messages:
                 assert r.peer == name  # replies go back where the request came from
                 [parsed] = parse_datagram(new_parser(), r.message.pack(self.vmav))[0]
@@ -479,6 +489,155 @@ def test_a_download_overlapping_an_upload_sees_one_consistent_plan():
     assert writer.result.ok and v.plan == waypoint_plan(6, seed=4)
     hub.deliver("reader")
     assert reader.result.ok and reader.result.plan == old  # the snapshot, not a mix
+
+
+# --- two ground stations with the same ids (issue 11, finding 2) ----------------------------------------------
+ADDR_A, ADDR_C = ("127.0.0.1", 50001), ("127.0.0.1", 50002)  # A and C: both 255/190, two ports
+
+
+def count_msg(n: int) -> M.MAVLink_message:
+    return M.MAVLink_mission_count_message(1, 1, n, 0)
+
+
+def items_of(plan: MissionPlan, *seqs: int) -> list[M.MAVLink_message]:
+    return [plan.wire_items[seq].to_message(target_system=1, target_component=1) for seq in seqs]
+
+
+def kinds(inbox: list) -> list[tuple[str, int]]:
+    return [(m.get_type(), m.type if m.get_type() == "MISSION_ACK" else m.seq) for m in inbox]
+
+
+def test_interleaved_uploaders_with_the_same_ids_never_mix_a_plan():
+    """The finding: A is half-way (asked for item 2) when C, also 255/190 but on another port,
+    sends MISSION_COUNT and its items 0 and 1; then A sends 2 and 3. Keyed by the ids alone this
+    was C0 C1 A2 A3, accepted, stored and ACKed. Now C is DENIED and its items ignored."""
+    accepted: list[PlanAccepted] = []
+    old = waypoint_plan(2, seed=1)
+    v = vehicle(old, events=accepted)
+    hub = Hub(v)
+    a = hub.add("a", 255, 190, ADDR_A)
+    hub.add("c", 255, 190, ADDR_C)
+    plan_a, plan_c = waypoint_plan(4, seed=5), waypoint_plan(4, seed=6)
+    hub.to_vehicle("a", a.upload(plan_a, now_s=0.0))
+    hub.deliver("a", 2)  # A sent items 0 and 1; the vehicle's request for item 2 is on its way
+    assert v.upload_owner == Sender(ADDR_A, 255, 190) and v.uploader == (255, 190)
+    hub.send("c", count_msg(4))
+    assert kinds(hub.inbox["c"]) == [("MISSION_ACK", M.MAV_MISSION_DENIED)]
+    hub.send("c", *items_of(plan_c, 0, 1))  # C pushes its items whatever it was told
+    assert kinds(hub.inbox["c"]) == [("MISSION_ACK", M.MAV_MISSION_DENIED)]  # ignored, not answered
+    assert v.upload_owner == Sender(ADDR_A, 255, 190) and v.plan == old
+    hub.deliver("a")  # A: items 2 and 3
+    assert a.result is not None and a.result.ok and a.result.opaque_id == plan_a.opaque_id
+    assert v.plan == plan_a  # exactly A's
+    assert [(e.plan, e.source_address) for e in accepted] == [(plan_a, ADDR_A)]  # what is written to disk
+    [denied] = [e for e in hub.events if isinstance(e, UploadFailed)]
+    assert (denied.result, denied.source_address, denied.peer) == (M.MAV_MISSION_DENIED, ADDR_C, "c")
+    assert denied.reason == "upload by 255/190 at 127.0.0.1:50001 in progress"  # names who holds it
+
+
+def test_a_second_client_with_the_same_ids_is_denied_and_cannot_disturb_the_upload():
+    """Every transfer message of C (same ids, another port) during A's upload: COUNT and
+    CLEAR_ALL are DENIED; REQUEST_LIST, requests and ACKs are C's own download; none of them
+    ends, restarts or feeds A's upload (a REQUEST_LIST or an error ACK from the owner would)."""
+    old = waypoint_plan(3, seed=2)
+    v = vehicle(old)
+    hub = Hub(v)
+    a = hub.add("a", 255, 190, ADDR_A)
+    c = hub.add("c", 255, 190, ADDR_C)
+    plan_a = waypoint_plan(10, seed=7)
+    hub.to_vehicle("a", a.upload(plan_a, now_s=0.0))
+    hub.deliver("a", 4)
+    for start in (lambda: c.upload(waypoint_plan(5, seed=8), now_s=0.0), lambda: c.clear(now_s=0.0)):
+        hub.to_vehicle("c", start())
+        hub.deliver("c")
+        assert c.result is not None and c.result.name == "MAV_MISSION_DENIED"
+    hub.to_vehicle("c", c.download(now_s=0.0))  # the accepted plan, never A's partial one
+    hub.deliver("c")
+    assert c.result.ok and c.result.plan == old
+    hub.send("c", M.MAVLink_mission_ack_message(1, 1, M.MAV_MISSION_OPERATION_CANCELLED, 0))
+    hub.send("c", M.MAVLink_mission_request_list_message(1, 1, 0))
+    hub.inbox["c"].clear()
+    assert v.upload_owner == Sender(ADDR_A, 255, 190)
+    hub.deliver("a")
+    assert a.result.ok and v.plan == plan_a
+    assert not [e for e in hub.events if isinstance(e, UploadFailed) and e.source_address == ADDR_A]
+
+
+def test_the_lost_final_ack_memo_answers_its_owner_only():
+    v = vehicle()
+    hub = Hub(v)
+    a = hub.add("a", 255, 190, ADDR_A)
+    hub.add("c", 255, 190, ADDR_C)
+    plan = waypoint_plan(3, seed=9)
+    hub.to_vehicle("a", a.upload(plan, now_s=0.0))
+    hub.deliver("a")
+    assert a.result.ok
+    hub.send("c", *items_of(plan, 2))  # C re-sending "its" last item: not C's upload, no ACK
+    assert hub.inbox["c"] == []
+    hub.send("a", *items_of(plan, 2))  # A's final ACK was lost: A re-sends and hears it again
+    [ack] = hub.inbox["a"]
+    assert ack.type == M.MAV_MISSION_ACCEPTED and opaque_id_of(ack) == plan.opaque_id
+
+
+def test_a_silent_owner_times_out_then_another_address_may_upload():
+    old = waypoint_plan(2, seed=1)
+    v = vehicle(old)
+    hub = Hub(v)
+    hub.add("a", 255, 190, ADDR_A)
+    c = hub.add("c", 255, 190, ADDR_C)
+    hub.send("a", count_msg(4))  # ... and A goes silent
+    hub.send("c", count_msg(2))
+    assert kinds(hub.inbox["c"]) == [("MISSION_ACK", M.MAV_MISSION_DENIED)]
+    hub.inbox["c"].clear()
+    cancelled = None
+    for _ in range(100):  # 5 re-requests 250 ms apart, then OPERATION_CANCELLED to A
+        hub.now_s = v.next_deadline_s
+        step = v.poll(now_s=hub.now_s)
+        cancelled = next((o for o in step.messages if o.message.get_type() == "MISSION_ACK"), None)
+        assert all(o.peer == "a" for o in step.messages)  # only the owner is asked or told
+        if cancelled is not None:
+            break
+    assert cancelled is not None and cancelled.message.type == M.MAV_MISSION_OPERATION_CANCELLED
+    assert not v.busy and v.plan == old and hub.now_s == pytest.approx(1.5)
+    plan_c = waypoint_plan(2, seed=6)
+    hub.to_vehicle("c", c.upload(plan_c, now_s=hub.now_s))
+    hub.deliver("c")
+    assert c.result.ok and v.plan == plan_c
+
+
+def test_downloads_by_the_same_ids_from_two_addresses_keep_their_own_snapshots():
+    """A reads the old plan; meanwhile W uploads a new one and C (A's ids, another port) starts a
+    download. Keyed by the ids alone C's MISSION_REQUEST_LIST replaced A's snapshot and A got the
+    old plan's first items followed by the new plan's."""
+    old, new = waypoint_plan(6, seed=3), waypoint_plan(6, seed=4)
+    v = vehicle(old)
+    hub = Hub(v)
+    a = hub.add("a", 255, 190, ADDR_A)
+    c = hub.add("c", 255, 190, ADDR_C)
+    w = hub.add("w", 250, 190, ("127.0.0.1", 50003))
+    hub.to_vehicle("a", a.download(now_s=0.0))
+    hub.deliver("a", 3)  # A has the count and two items
+    hub.to_vehicle("w", w.upload(new, now_s=0.0))
+    hub.deliver("w")
+    assert w.result.ok and v.plan == new
+    hub.to_vehicle("c", c.download(now_s=0.0))
+    hub.deliver("c", 2)  # C's snapshot (the new plan) is open
+    hub.deliver("a")
+    hub.deliver("c")
+    assert a.result.ok and a.result.plan == old and a.result.opaque_id == old.opaque_id
+    assert c.result.ok and c.result.plan == new
+
+
+def test_without_an_address_the_ids_identify_the_sender_as_before():
+    """A transport without addresses (a serial line, these in-memory tests) passes none: the
+    same ids are the same ground station, whose MISSION_COUNT restarts its own upload."""
+    v = vehicle()
+    hub = Hub(v)
+    hub.add("x", 255, 190)
+    hub.send("x", count_msg(3))
+    assert v.upload_owner == Sender(None, 255, 190) and str(v.upload_owner) == "255/190"
+    hub.send("x", count_msg(2))  # a restart, not a denial
+    assert kinds(hub.inbox["x"]) == [("MISSION_REQUEST_INT", 0), ("MISSION_REQUEST_INT", 0)]
 
 
 def test_out_of_order_item_is_dropped_and_the_expected_one_re_requested():

@@ -35,7 +35,7 @@ from mission.mission_items import (
     Waypoint,
 )
 from mission.mission_protocol import mission_count_message, opaque_id_of
-from sitl.gcs_client import GcsClient
+from sitl.gcs_client import GcsClient, GcsTimeout
 from sitl.processes import ChildProcess, start_autopilot, start_sim
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -365,3 +365,67 @@ def test_a_stored_mission_the_map_refuses_is_not_loaded(vehicles, tmp_path):
     assert "Stored mission refused, none loaded: MAV_MISSION_INVALID_PARAM5_X (item 0:" in said and "seafloor" in said
     assert count.ok and len(count.plan) == 0
     assert not (v.state_dir / ".mission.plan.x1y2.tmp").exists()
+
+
+# --- (6) two ground stations with the same ids: never a mixed plan (issue 11, finding 2) ---------------------
+def test_two_uploaders_with_the_same_ids_never_mix_a_plan(vehicles):
+    """A and C are both 255/190 (QGroundControl's and lauv-mission's default) on two ports. A is
+    half-way (the vehicle asked it for item 2) when C sends MISSION_COUNT and pushes its items 0
+    and 1; then A sends its items 2 and 3. With sessions keyed by the ids alone the vehicle took
+    C's COUNT as A restarting and stored, and ACKed, C0 C1 A2 A3. Keyed by address as well, C is
+    DENIED (and told why), its items are ignored, and the plan on disk and read back is A's."""
+    v = vehicles(dt=0.1)
+    plan_a = MissionPlan(items=tuple(Waypoint(position=geo(e, n, 12.0))
+                                     for e, n in ((20, 10), (30, 12), (40, 18), (45, 22))))
+    plan_c = MissionPlan(items=tuple(Waypoint(position=geo(e, n, 12.0))
+                                     for e, n in ((25, 30), (35, 35), (50, 30), (60, 25))))
+    mixed = MissionPlan(items=plan_c.items[:2] + plan_a.items[2:])  # what the finding stored
+
+    def item(plan: MissionPlan, seq: int):
+        return plan.wire_items[seq].to_message(target_system=1, target_component=1)
+
+    def request(seq: int):
+        return lambda m: m.get_type() == "MISSION_REQUEST_INT" and m.seq == seq
+
+    def transfer_reply(m) -> bool:
+        return m.get_type() in ("MISSION_ACK", "MISSION_REQUEST_INT")
+
+    with GcsClient(v.port) as a, GcsClient(v.port) as c:
+        assert (a.mav.srcSystem, a.mav.srcComponent) == (c.mav.srcSystem, c.mav.srcComponent) == (255, 190)
+        port_a = a.sock.getsockname()[1]
+        assert port_a != c.sock.getsockname()[1]
+        a.wait_heartbeat(5.0)
+        c.wait_heartbeat(5.0)
+        a.send(mission_count_message(target_system=1, target_component=1, count=len(plan_a), mission_type=0))
+        for seq in (0, 1):
+            a.wait_for(request(seq), 2.0)
+            a.send(item(plan_a, seq))
+        a.wait_for(request(2), 2.0)  # A is half-way
+        c.send(mission_count_message(target_system=1, target_component=1, count=len(plan_c), mission_type=0))
+        c_answer = c.wait_for(transfer_reply, 2.0)
+        # C pushes its first items whatever it was told, then A goes on: C0 C1 A2 A3 on the wire.
+        c.send(item(plan_c, 0))
+        c.send(item(plan_c, 1))
+        a.send(item(plan_a, 2))
+        a.send(item(plan_a, 3))
+        a_ack = a.wait_for(lambda m: m.get_type() == "MISSION_ACK", 3.0)
+        c.poll(0.5)
+        c_transfer = [(m.get_type(), m.type if m.get_type() == "MISSION_ACK" else m.seq)
+                      for m in c.received if transfer_reply(m)]
+        stored = read_mission_file(v.state_dir / "mission.plan").plan
+        readback = a.download_mission()
+        try:
+            refused = c.wait_text("Mission refused", 3.0)
+        except GcsTimeout:
+            refused = ""
+        # Once A is done, C may upload.
+        c_later = c.upload_mission(plan_c)
+        stored_later = read_mission_file(v.state_dir / "mission.plan").plan
+    assert stored != mixed, "the vehicle stored a mix of two uploads (C0 C1 A2 A3)"
+    assert stored == plan_a
+    assert a_ack.type == mavlink.MAV_MISSION_ACCEPTED and opaque_id_of(a_ack) == plan_a.opaque_id
+    assert c_answer.get_type() == "MISSION_ACK" and c_answer.type == mavlink.MAV_MISSION_DENIED
+    assert c_transfer == [("MISSION_ACK", mavlink.MAV_MISSION_DENIED)], "C was asked for items or ACKed"
+    assert readback.ok and readback.plan == plan_a and readback.opaque_id == plan_a.opaque_id
+    assert f"upload by 255/190 at 127.0.0.1:{port_a} in progress" in refused, refused  # who holds it
+    assert c_later.ok and c_later.opaque_id == plan_c.opaque_id and stored_later == plan_c

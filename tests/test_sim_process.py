@@ -1,4 +1,5 @@
-"""``lauv-sim`` as a real process: READY handshake, lockstep over UDP, robustness, options.
+"""``lauv-sim`` as a real process: READY handshake, lockstep over UDP, robustness, options, the peer
+lock and the session start (issue 11: one datagram from another socket used to reset the world).
 
 Each simulator runs as ``python -m sim_vehicle`` in its own process group; readiness is the READY
 line on stdout (never a sleep); the client socket is bound to 127.0.0.1:0; every process group
@@ -38,7 +39,7 @@ DT_USEC = 100_000
 class Sim:
     """One lauv-sim process and a client socket talking to it."""
 
-    def __init__(self, args: list[str], stderr_path: Path) -> None:
+    def __init__(self, args: list[str], stderr_path: Path, sock: socket.socket | None = None) -> None:
         self.stderr_path = stderr_path
         self._stderr = open(stderr_path, "wb")
         self.proc = subprocess.Popen(
@@ -51,7 +52,7 @@ class Sim:
         )
         self.ready_line: str | None = None
         self.port: int | None = None
-        self.sock: socket.socket | None = None
+        self.sock: socket.socket | None = sock  # the autopilot's socket (bound to 127.0.0.1:0 if not given)
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         self.parser = hil_codec.new_parser()
 
@@ -73,8 +74,9 @@ class Sim:
         m = READY_RE.match(self.ready_line)
         assert m, f"unexpected READY line {self.ready_line!r}"
         self.port = int(m.group(1))
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        if self.sock is None:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.bind(("127.0.0.1", 0))
         return self.ready_line
 
     def stderr(self) -> str:
@@ -132,8 +134,8 @@ class Sim:
 def launch(tmp_path):
     sims: list[Sim] = []
 
-    def start(*args: str, ready: bool = True) -> Sim:
-        sim = Sim(list(args), tmp_path / f"sim{len(sims)}.stderr")
+    def start(*args: str, ready: bool = True, sock: socket.socket | None = None) -> Sim:
+        sim = Sim(list(args), tmp_path / f"sim{len(sims)}.stderr", sock)
         sims.append(sim)
         if ready:
             sim.wait_ready()
@@ -328,3 +330,156 @@ def test_world_error_changes_the_sonar_only(launch):
     log = perturbed.stderr()
     assert "world toy+world(0.5 m, 2 m)" in log and "differs from map toy by rms" in log
     assert "world: the map itself" in plain.stderr()
+
+
+# --- the peer lock and the session start (issue 11, finding 3) ---------------------------------------
+FOREIGN_WAIT_S = 0.5  # how long a foreign socket listens for the answer it must not get
+
+
+def _client() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    return sock
+
+
+def _silent(sock: socket.socket, timeout_s: float = FOREIGN_WAIT_S) -> bool:
+    """True when nothing at all arrives on ``sock`` within ``timeout_s``."""
+    sock.settimeout(timeout_s)
+    try:
+        sock.recvfrom(65535)
+    except TimeoutError:
+        return True
+    return False
+
+
+def _hello(mav: mavlink.MAVLink, session_id: int, counter: int = 1) -> bytes:
+    """What a starting autopilot sends (autopilot.service.sim_link): its command with a session start."""
+    cmd = ActuatorCommand(thrust_n=0.0, yaw_torque_n_m=0.0, depth_cmd_m=0.0)
+    return hil_codec.encode_actuator_command(cmd, counter, 0, True, mav=mav, session_start=session_id)
+
+
+def test_a_foreign_socket_cannot_reset_step_or_get_answers(launch):
+    """The regression of the finding: one HIL_ACTUATOR_CONTROLS with counter 1 from any local
+    socket restarted the simulation (and was answered). Now the simulator serves the address that
+    spoke first; the other socket's datagrams, counter 1, the next counter, a session start and
+    junk, change nothing: the served autopilot's frames are byte for byte those of an undisturbed
+    simulator with the same seed."""
+    attacked, reference = (launch("--seed", "9", ready=False) for _ in range(2))
+    for sim in (attacked, reference):
+        sim.wait_ready()
+
+    def drive(sim: Sim, counters: range) -> list[bytes]:
+        return [sim.exchange(c, thrust=8.0, yaw=math.sin(0.3 * c), depth=5.0) for c in counters]
+
+    expected = drive(reference, range(1, 61))
+    assert drive(attacked, range(1, 31)) == expected[:30]
+    foreign = _client()
+    try:
+        fmav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)  # the autopilot's identity: only the address differs
+        zero = ActuatorCommand(thrust_n=0.0, yaw_torque_n_m=0.0, depth_cmd_m=0.0)
+        nan = mavlink.MAVLink_hil_actuator_controls_message(0, [math.nan] + [0.0] * 14 + [31.0], 0, 1).pack(fmav)
+        attack = [
+            hil_codec.encode_actuator_command(zero, 1, 0, True, mav=fmav),  # the finding: counter 1
+            hil_codec.encode_actuator_command(zero, 31, 0, True, mav=fmav),  # the next counter: would step
+            hil_codec.encode_actuator_command(zero, 0, 0, True, mav=fmav),  # would be answered with the t=0 frame
+            _hello(fmav, 4242),  # a deliberate session start while the served autopilot is live
+            nan,
+            b"\xfd\x09garbage",
+        ]
+        n_sent = 0
+        for k in range(200):  # bounded: 200 datagrams, about 12 kB, well inside the socket buffer
+            foreign.sendto(attack[k % len(attack)], ("127.0.0.1", attacked.port))
+            n_sent += 1
+        assert _silent(foreign), "the simulator answered a foreign socket"
+        foreign_port = foreign.getsockname()[1]
+    finally:
+        foreign.close()
+    # Time, physics, noise streams and even the MAVLink sequence continue as if nothing happened.
+    assert drive(attacked, range(31, 61)) == expected[30:]
+    assert attacked.messages(expected[-1])[-1].time_usec == 60 * DT_USEC
+    assert attacked.stop() == 0
+    log = attacked.stderr()
+    assert f"ignoring a datagram from 127.0.0.1:{foreign_port}" in log
+    assert log.count("ignoring a datagram from") <= 2  # rate-limited: not one line per datagram
+    assert f"{n_sent} datagram(s) from other addresses ignored" in log  # but every one counted
+    assert "reset" not in log
+
+
+def test_autopilot_option_pins_the_peer(launch):
+    autopilot = _client()
+    sim = launch("--autopilot", f"127.0.0.1:{autopilot.getsockname()[1]}", sock=autopilot)
+    foreign = _client()
+    try:
+        # The foreign socket speaks first: an unpinned simulator would have locked to it.
+        foreign.sendto(_hello(mavlink.MAVLink(None, srcSystem=1, srcComponent=1), 99), ("127.0.0.1", sim.port))
+        assert _silent(foreign)
+    finally:
+        foreign.close()
+    times = [sim.messages(sim.exchange(c, thrust=5.0))[-1].time_usec for c in range(1, 6)]
+    assert times == [n * DT_USEC for n in range(1, 6)]  # the foreign start neither reset nor stepped
+    log = sim.stderr()
+    assert "(pinned)" in log and "ignoring a datagram from 127.0.0.1:" in log
+
+
+def test_the_session_start_is_the_one_reset_and_is_acknowledged(launch):
+    sim = launch("--seed", "2")
+    run1 = [sim.frame(sim.exchange(c, thrust=8.0, depth=5.0)) for c in range(1, 21)]
+    # A lower counter alone is stale from the served autopilot too: no reply, no reset.
+    sim.command(1, thrust=8.0, depth=5.0)
+    assert sim.recv(timeout_s=0.3) is None
+    assert sim.messages(sim.exchange(21, thrust=8.0, depth=5.0))[-1].time_usec == 21 * DT_USEC
+    # The documented step: the session start acts before its command (counter 1).
+    cmd = ActuatorCommand(thrust_n=8.0, yaw_torque_n_m=0.0, depth_cmd_m=5.0)
+    start = hil_codec.encode_actuator_command(cmd, 1, 0, True, mav=sim.mav, session_start=77)
+    sim.send(start)
+    reply = sim.recv()
+    assert reply is not None, sim.stderr()
+    msgs = sim.messages(reply)
+    ack = msgs[0]
+    assert ack.get_type() == "COMMAND_ACK" and hil_codec.decode_session_ack(ack) == (77, mavlink.MAV_RESULT_ACCEPTED)
+    assert (ack.target_system, ack.target_component) == (1, 1)  # addressed to the sender
+    assert msgs[-1].get_type() == "HIL_SENSOR" and msgs[-1].time_usec == DT_USEC  # reset, then one step
+    # The request resent (its reply was lost): the same reply, byte for byte; no second reset.
+    sim.send(start)
+    assert sim.recv() == reply
+    run2 = [sim.frame(reply)] + [sim.frame(sim.exchange(c, thrust=8.0, depth=5.0)) for c in range(2, 21)]
+    assert [repr(f) for f in run2] == [repr(f) for f in run1]  # the seed's run again
+    # A late copy once the session moved on: acknowledged again with the current frame, no reset.
+    sim.send(start)
+    late = sim.messages(sim.recv())
+    assert late[0].get_type() == "COMMAND_ACK" and late[-1].time_usec == 20 * DT_USEC
+    assert sim.messages(sim.exchange(21, thrust=8.0, depth=5.0))[-1].time_usec == 21 * DT_USEC
+    assert "session 77 started by 127.0.0.1:" in sim.stderr()
+
+
+def test_a_restarted_autopilot_on_a_new_port_takes_over_only_after_silence(launch):
+    takeover_s = 0.5
+    sim = launch("--takeover-after-s", f"{takeover_s:g}")
+    for c in range(1, 11):
+        sim.exchange(c, thrust=8.0)
+    old_last_s = time.monotonic()
+    new = _client()  # the restarted autopilot: a new ephemeral port
+    try:
+        hello = _hello(mavlink.MAVLink(None, srcSystem=1, srcComponent=1), 1234)
+        reply = None
+        for _ in range(100):  # bounded: every 50 ms for at most 5 s, as the autopilot retransmits
+            new.sendto(hello, ("127.0.0.1", sim.port))
+            new.settimeout(0.05)
+            try:
+                reply, _ = new.recvfrom(65535)
+                break
+            except TimeoutError:
+                pass
+        took_s = time.monotonic() - old_last_s
+        assert reply is not None, sim.stderr()
+    finally:
+        new.close()
+    # Not while the old autopilot could still be alive; soon after it fell silent.
+    assert takeover_s - 0.1 <= took_s < takeover_s + 3.0
+    msgs = sim.messages(reply)
+    assert hil_codec.decode_session_ack(msgs[0]) == (1234, mavlink.MAV_RESULT_ACCEPTED)
+    assert msgs[-1].time_usec == DT_USEC  # a new session: the world from t = 0
+    # The old address is now the foreign one.
+    sim.command(11, thrust=8.0)
+    assert sim.recv(timeout_s=0.3) is None
+    assert "takes over with a session start" in sim.stderr()

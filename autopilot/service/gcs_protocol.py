@@ -41,7 +41,9 @@ MANUAL_CONTROL, PARAM_*, HEARTBEAT (GCS liveness),
 MISSION_SET_CURRENT (answered with a MISSION_CURRENT broadcast, or a STATUSTEXT if the item does
 not exist). The mission transfer messages (MISSION_COUNT, _ITEM(_INT), _REQUEST(_INT),
 _REQUEST_LIST, _ACK, _CLEAR_ALL) never get here: the service routes them to
-``mission.mission_protocol.VehicleMissionServer``. Anything else is ignored.
+``mission.mission_protocol.VehicleMissionServer`` together with the datagram's source address,
+which with the sender's ids owns a transfer (two ground stations with the same 255/190 on two
+ports are two uploaders, the second DENIED: ``docs/missions.md``). Anything else is ignored.
 """
 
 from __future__ import annotations

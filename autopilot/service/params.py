@@ -7,21 +7,38 @@ MAVLink parameter service (``en/services/parameter.md``):
 - PARAM_REQUEST_READ by name (``param_index`` = -1) or by index -> that PARAM_VALUE;
 - PARAM_SET -> PARAM_VALUE broadcast to every ground station: the new value when accepted, the
   OLD value plus a STATUSTEXT naming the problem when refused (NaN, out of range, not an
-  integer for an INT32 parameter, read-only, or refused by the component's own validation).
+  integer for an INT32 parameter, read-only, refused by the component's own validation, or a
+  ``param_type`` that is not a MAV_PARAM_TYPE or does not fit the value: see below).
 
 The set of parameters never changes after start (a GCS that synced the list keeps indices that
 stay valid). INT32 values travel as the float of the integer (MAV_PROTOCOL_CAPABILITY_PARAM_
-ENCODE_C_CAST); REAL32 values are rounded to float32 when set, so the echo equals what is stored.
+ENCODE_C_CAST, as ArduPilot); REAL32 values are rounded to float32 when set, so the echo equals
+what is stored.
+
+``param_type`` of a PARAM_SET: ArduPilot, whose C-cast encoding this is, takes the type from its
+own table and ignores the sender's, so ground stations and pymavlink (whose default type is
+REAL32 for everything) get away with any type. This table does the same wherever the type can
+carry the number: a real type (REAL32/REAL64), or an integer type whose value is an integer in
+that type's range, is taken as the number (an INT32 parameter then needs a whole number, as
+always). Refused (:func:`param_type_problem`): a type outside MAV_PARAM_TYPE (1..10), and an
+integer type whose float is not such an integer, which is what a sender using bytewise encoding
+produces (the bits of INT32 21 read as a float are 2.9e-44): taking that as the number would set
+NAV_DEPTH to 2.9e-44 m.
 
 Values a ground station sets are persisted (:class:`ParamStore`: JSON, written to a temporary
 file and moved into place with ``os.replace``, so a crash leaves the old or the new file, never a
 torn one) and reloaded at the next start. Command-line overrides apply to the run they were given
-for and are not written.
+for and are not written. A stored file that cannot be used is never overwritten: it is moved
+aside (:mod:`autopilot.service.state_files`) and the table starts on its defaults; a stored value
+the table or a component refuses falls back to that parameter's default
+(:attr:`ParamTable.refused_stored`), the other stored values still apply.
 """
 
 from __future__ import annotations
 
 import enum
+import errno
+import glob
 import json
 import logging
 import math
@@ -29,17 +46,24 @@ import os
 import re
 import struct
 import tempfile
+import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot.service.state_files import move_aside, remove_stale_temporaries
+from mission.bounded_json import InputLimitError, loads_bounded, read_file_bounded
 
 log = logging.getLogger(__name__)
 
 PARAM_ID_LEN = 16
 _NAME_RE = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
 STORE_FORMAT = 1
+# The whole table is about 1 kB of JSON; a file a thousand times that is not one we wrote.
+STORE_MAX_BYTES = 1 << 20
+_SHOW_CHARS = 40  # of a stored name or value quoted in a message
 
 
 class ParamKind(enum.IntEnum):
@@ -88,6 +112,22 @@ class ParamSpec:
 
 
 @dataclass(frozen=True, kw_only=True)
+class StoredRefusal:
+    """A stored value the table did not apply at start, and why."""
+
+    name: str
+    value: object  # as stored (a number for files ParamStore read)
+    reason: str
+    in_force: float | None  # the value used instead (the default or the command line's); None: no such parameter
+
+    def text(self) -> str:
+        """For the operator (STATUSTEXT): the parameter, the stored value, why, what is used."""
+        shown = f"{self.value:g}" if isinstance(self.value, float) else _show(self.value)
+        instead = f"; using {self.in_force:g}" if self.in_force is not None else "; ignored"
+        return f"Stored {_show(self.name, quote=False)}={shown} refused: {self.reason}{instead}"
+
+
+@dataclass(frozen=True, kw_only=True)
 class SetOutcome:
     accepted: bool
     name: str
@@ -100,6 +140,12 @@ class ParamTable:
 
     ``validate(values)`` is the components' own check (it builds their frozen parameter
     dataclasses and raises ValueError with their message); it sees the complete candidate table.
+
+    At construction the defaults and ``overrides`` (the command line: a bad one raises
+    ValueError, the caller's error to report) form the base; then each ``stored`` value, in table
+    order, is checked on its own and by ``validate`` with the values accepted so far. One that
+    fails falls back to what the base has and is listed in :attr:`refused_stored`: a stored file
+    never stops the table from being built.
     """
 
     def __init__(
@@ -120,20 +166,40 @@ class ParamTable:
         self._stored: dict[str, float] = {}
         self._listeners: list[Callable[[str, float], None]] = []
         self.version = 0  # incremented on every accepted change (lets readers cache derived configs)
-        for name, value in (stored or {}).items():
-            problem = self._problem(name, value, allow_read_only=False)
-            if problem:
-                log.warning("ignoring stored parameter %s=%r: %s", name, value, problem)
-                continue
-            spec = self._specs[self._index[name]]
-            self._values[name] = spec.normalise(value)
-            self._stored[name] = self._values[name]
-        for name, value in (overrides or {}).items():
+        overrides = dict(overrides or {})
+        for name, value in overrides.items():
             problem = self._problem(name, value, allow_read_only=True)
             if problem:
                 raise ValueError(f"{name}={value!r}: {problem}")
             self._values[name] = self._specs[self._index[name]].normalise(value)
         validate(dict(self._values))
+        refused: list[StoredRefusal] = []
+        stored = dict(stored or {})
+        known = [s.name for s in self._specs if s.name in stored]
+        for name in known + [n for n in stored if n not in self._index]:
+            value = stored[name]
+            if name not in self._index:  # e.g. written by a version that had it
+                problem = "no such parameter"
+            else:
+                problem = self._problem(name, value, allow_read_only=False)
+            if problem is None and name not in overrides:
+                candidate = dict(self._values)
+                candidate[name] = self._specs[self._index[name]].normalise(value)
+                try:
+                    validate(candidate)
+                except Exception as exc:  # noqa: BLE001 - whatever a component raises, start-up goes on
+                    problem = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+            if problem is not None:
+                in_force = self._values[name] if name in self._index else None
+                refusal = StoredRefusal(name=name, value=value, reason=problem, in_force=in_force)
+                log.warning("%s", refusal.text())
+                refused.append(refusal)
+                continue
+            normalised = self._specs[self._index[name]].normalise(value)
+            self._stored[name] = normalised  # persisted again by the next save
+            if name not in overrides:  # the command line wins for this run
+                self._values[name] = normalised
+        self.refused_stored: tuple[StoredRefusal, ...] = tuple(refused)
 
     # --- reading ----------------------------------------------------------------------------
     @property
@@ -201,34 +267,80 @@ class ParamTable:
         return SetOutcome(accepted=True, name=name, value=new, message=note)
 
 
+class StoreUnavailable(OSError):
+    """Saving is off for this run: the stored file could not be read and could not be moved aside."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class StoreLoad:
+    """What :meth:`ParamStore.load` found."""
+
+    values: dict[str, float] = field(default_factory=dict)
+    problem: str | None = None  # why the file was not used (None: it was used, or there was none)
+    moved_to: Path | None = None  # where the unusable file now is (None with a problem: it could not be moved)
+    removed_temporaries: tuple[Path, ...] = ()
+
+    def text(self, name: str) -> str | None:
+        """The operator's notice (STATUSTEXT) when the file was not used, else None."""
+        if self.problem is None:
+            return None
+        if self.moved_to is not None:
+            return f"{name} corrupt ({self.problem}): moved to {self.moved_to.name}; parameters at defaults"
+        return f"{name} unusable ({self.problem}) and not movable: parameters at defaults, changes NOT saved"
+
+
 class ParamStore:
-    """Parameters persisted as JSON in a state directory, replaced atomically."""
+    """Parameters persisted as JSON in a state directory, replaced atomically.
 
-    def __init__(self, path: Path) -> None:
+    :meth:`load` (once, at start) removes temporary files an interrupted save left, reads the file
+    with bounds (at most :data:`STORE_MAX_BYTES`, JSON nesting bounded) and checks its structure
+    (``{"format": 1, "params": {NAME: finite number, ...}}``). A file that is not exactly that is
+    moved aside to ``params.json.corrupt-<UTC time>`` and the load is empty: the next save writes a
+    fresh file and the operator's old one stays. If it cannot even be moved, saving is off for the
+    run (:class:`StoreUnavailable`), so it is not overwritten either.
+    """
+
+    def __init__(self, path: Path, *, unix_s: Callable[[], float] = time.time,
+                 max_bytes: int = STORE_MAX_BYTES) -> None:
         self.path = Path(path)
+        self._unix_s = unix_s
+        self._max_bytes = max_bytes
+        self._unavailable: str | None = None
 
-    def load(self) -> dict[str, float]:
+    @property
+    def temporary_glob(self) -> str:
+        """What :meth:`save` names its temporary files (``params.json.<random>.tmp``)."""
+        return glob.escape(self.path.name) + ".*.tmp"
+
+    def load(self) -> StoreLoad:
+        removed = tuple(remove_stale_temporaries(self.path.parent, self.temporary_glob))
         try:
-            data = json.loads(self.path.read_text())
+            data = read_file_bounded(self.path, max_bytes=self._max_bytes)
         except FileNotFoundError:
-            return {}
-        except (OSError, ValueError) as exc:
-            log.warning("cannot read stored parameters %s (%s); using defaults", self.path, exc)
-            return {}
-        params = data.get("params") if isinstance(data, dict) else None
-        if not isinstance(params, dict):
-            log.warning("stored parameters %s: no 'params' object; using defaults", self.path)
-            return {}
-        out = {}
-        for name, value in params.items():
-            if isinstance(name, str) and isinstance(value, (int, float)) and not isinstance(value, bool):
-                out[name] = float(value)
-            else:
-                log.warning("stored parameters %s: ignoring entry %r", self.path, name)
-        return out
+            return StoreLoad(removed_temporaries=removed)
+        except OSError as exc:
+            problem = f"unreadable: {exc.strerror or exc}"
+        except InputLimitError as exc:
+            problem = str(exc)
+        else:
+            try:
+                return StoreLoad(values=parse_store(data), removed_temporaries=removed)
+            except ValueError as exc:
+                problem = str(exc)
+        try:
+            moved = move_aside(self.path, unix_s=self._unix_s())
+        except OSError as exc:
+            self._unavailable = f"{self.path.name} unusable and not movable ({exc.strerror or exc})"
+            log.error("stored parameters %s: %s; cannot move it aside (%s): defaults, and parameter changes "
+                      "will NOT be saved in this run (that would overwrite it)", self.path, problem, exc)
+            return StoreLoad(problem=problem, removed_temporaries=removed)
+        log.error("stored parameters %s: %s; moved to %s, starting on defaults", self.path, problem, moved)
+        return StoreLoad(problem=problem, moved_to=moved, removed_temporaries=removed)
 
     def save(self, values: Mapping[str, float]) -> None:
         """Write all of ``values``: temporary file in the same directory, fsync, os.replace."""
+        if self._unavailable is not None:
+            raise StoreUnavailable(errno.EROFS, self._unavailable)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         text = json.dumps({"format": STORE_FORMAT, "params": dict(sorted(values.items()))}, indent=2) + "\n"
         fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", suffix=".tmp", dir=self.path.parent)
@@ -244,6 +356,61 @@ class ParamStore:
             except OSError:
                 pass
             raise
+
+
+def parse_store(data: bytes) -> dict[str, float]:
+    """The ``params`` of a stored file; ValueError naming what is wrong with it.
+
+    Strict: everything a save writes and nothing else, so a file damaged in any way is moved aside
+    whole rather than half applied. Names are not checked here (an unknown one is the table's
+    per-parameter refusal: a parameter a later version removed must not make the file corrupt).
+    """
+    if not data.strip():
+        raise ValueError("empty (truncated?)")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError("not UTF-8 text") from None
+    try:
+        root = loads_bounded(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"not valid JSON: {exc.msg}: line {exc.lineno} column {exc.colno}") from None
+    except InputLimitError as exc:
+        raise ValueError(str(exc)) from None
+    except ValueError as exc:  # the json module's own refusals (an integer of more than 4300 digits)
+        raise ValueError(f"not valid JSON: {exc}") from None
+    if not isinstance(root, dict):
+        raise ValueError(f"not a JSON object but {_json_kind(root)}")
+    if "format" in root and (type(root["format"]) is not int or root["format"] != STORE_FORMAT):
+        raise ValueError(f"format {_show(root['format'])}, this version reads {STORE_FORMAT}")
+    if "params" not in root:
+        raise ValueError("no 'params' object")
+    params = root["params"]
+    if not isinstance(params, dict):
+        raise ValueError(f"'params' is {_json_kind(params)}, not an object")
+    out: dict[str, float] = {}
+    for name, value in params.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{_show(name, quote=False)} is {_show(value)}, not a number")
+        try:
+            number = float(value)
+        except OverflowError:  # an integer literal beyond float range
+            number = math.inf
+        if not math.isfinite(number):
+            raise ValueError(f"{_show(name, quote=False)} is {_show(value)}, not a finite number")
+        out[name] = number
+    return out
+
+
+def _json_kind(value: object) -> str:
+    names = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", type(None): "null"}
+    return names.get(type(value), "a number")
+
+
+def _show(value: object, *, quote: bool = True) -> str:
+    """A value for a message, cut short (a name or value in a damaged file can be any length)."""
+    text = json.dumps(value) if quote or not isinstance(value, str) else value
+    return text if len(text) <= _SHOW_CHARS else text[: _SHOW_CHARS - 3] + "..."
 
 
 @dataclass
@@ -296,10 +463,11 @@ class ParamProtocol:
             out.texts.append((mavlink.MAV_SEVERITY_WARNING, f"PARAM_SET: no parameter {name!r}"))
             return
         value = float(msg.param_value)
-        if msg.param_type == mavlink.MAV_PARAM_TYPE_INT32 and self._table.spec(name).kind is ParamKind.REAL32:
-            # A sender using bytewise encoding would put int bits here; C-cast is what we advertise.
-            log.debug("PARAM_SET %s sent as INT32 for a REAL32 parameter; taking the value as is", name)
-        outcome = self._table.set(name, value)
+        problem = param_type_problem(int(msg.param_type), value)
+        if problem is not None:
+            outcome = SetOutcome(accepted=False, name=name, value=self._table[name], message=f"{name}: {problem}")
+        else:
+            outcome = self._table.set(name, value)
         if outcome.accepted:
             log.info("parameter %s = %g", name, outcome.value)
             if self._store is not None:
@@ -314,6 +482,40 @@ class ParamProtocol:
             log.info("refused PARAM_SET %s=%r: %s", name, value, outcome.message)
             out.texts.append((mavlink.MAV_SEVERITY_WARNING, outcome.message or f"{name}: refused"))
         out.broadcast.append(self.param_value(index))
+
+
+# The integer MAV_PARAM_TYPEs and the values each can hold; REAL32/REAL64 carry any number.
+_INTEGER_TYPES = {
+    mavlink.MAV_PARAM_TYPE_UINT8: (0, 2**8 - 1),
+    mavlink.MAV_PARAM_TYPE_INT8: (-(2**7), 2**7 - 1),
+    mavlink.MAV_PARAM_TYPE_UINT16: (0, 2**16 - 1),
+    mavlink.MAV_PARAM_TYPE_INT16: (-(2**15), 2**15 - 1),
+    mavlink.MAV_PARAM_TYPE_UINT32: (0, 2**32 - 1),
+    mavlink.MAV_PARAM_TYPE_INT32: (-(2**31), 2**31 - 1),
+    mavlink.MAV_PARAM_TYPE_UINT64: (0, 2**64 - 1),
+    mavlink.MAV_PARAM_TYPE_INT64: (-(2**63), 2**63 - 1),
+}
+_REAL_TYPES = (mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_REAL64)
+
+
+def param_type_problem(param_type: int, value: float) -> str | None:
+    """Why a PARAM_SET's ``param_type`` and value cannot be taken as a number (C-cast), or None.
+
+    The module docstring says why the type is otherwise not matched against the parameter's kind.
+    """
+    if param_type in _REAL_TYPES:
+        return None
+    bounds = _INTEGER_TYPES.get(param_type)
+    if bounds is None:
+        return f"refused, param_type {param_type} is not a MAV_PARAM_TYPE (1..10)"
+    lo, hi = bounds
+    short = mavlink.enums["MAV_PARAM_TYPE"][param_type].name.removeprefix("MAV_PARAM_TYPE_")
+    if not (math.isfinite(value) and value == int(value)):
+        return (f"refused, param_type {short} but value {value:.6g} is not an integer "
+                f"(bytewise-encoded? send the number itself, C-cast)")
+    if not lo <= value <= hi:
+        return f"refused, param_type {short} but value {value:.6g} is outside {lo}..{hi}"
+    return None
 
 
 def _param_name(param_id: str | bytes) -> str:

@@ -21,6 +21,15 @@ MISSION_ACK leaves, reloaded at start, and handed to the navigator's mission exe
 flies it in AUTO (:mod:`autopilot.mission_executor`); its events become MISSION_ITEM_REACHED,
 MISSION_CURRENT and STATUSTEXT broadcasts.
 
+State files at start (``params.json``, ``mission.plan``): temporaries of an interrupted save are
+removed; a file that cannot be read or parsed is moved aside to ``<name>.corrupt-<UTC time>``
+(:mod:`autopilot.service.state_files`) and the service starts without it (parameter defaults, no
+mission), so the next save writes a new file and never the operator's old one; a stored
+parameter value that is refused falls back to its default. Nothing in a state file stops the
+start. Each such problem is logged and becomes a start-up notice: a STATUSTEXT sent to every
+ground station on its first GCS HEARTBEAT (one that connects later gets them then too), because
+at start nobody is listening yet.
+
 Idle hold (lockstep only): when the vehicle floats at rest at the surface with a complete
 surface fix and nothing is commanded (:meth:`Navigator.idle`), the autopilot stops advancing
 simulation time: it keeps resending the last frame (same counter, which the simulator answers
@@ -32,9 +41,9 @@ in simulation time: those commands all land on the same frame whatever the wall-
 from __future__ import annotations
 
 import asyncio
+import glob
 import logging
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -52,6 +61,7 @@ from autopilot.service.links import Address, DatagramEndpoint, LinkUrl, bind_hos
 from autopilot.service.mavlink_peer import MavlinkPeer
 from autopilot.service.navigator import ZERO_COMMAND, ActiveRoute, GoalRefused, ManualInput, Navigator
 from autopilot.service.params import ParamProtocol, ParamStore, ParamTable
+from autopilot.service.state_files import fsync_directory, move_aside, remove_stale_temporaries
 from autopilot.service.ratelimit import RateLimitedLog, TokenBucket
 from autopilot.service.sim_link import FrameKind, Received, SimSession
 from autopilot.service.streams import StreamScheduler
@@ -75,24 +85,14 @@ GPS_FRESH_S = 1.0  # simulation time
 SONAR_FRESH_S = 5.0  # simulation time
 INT16_UNUSED = 32767  # MANUAL_CONTROL: axis not used
 MISSION_FILE = "mission.plan"  # in the state directory (QGroundControl .plan JSON)
+PARAMS_FILE = "params.json"  # in the state directory (autopilot.service.params.ParamStore)
+MAX_REFUSAL_NOTICES = 10  # stored values refused at start, one STATUSTEXT each; the rest summed up
 MISSION_MAX_ITEMS = 1000
+# 1000 items as the service writes them are about 0.5 MB; a stored file far larger is not ours.
+MISSION_FILE_MAX_BYTES = 4 << 20
 MISSION_MAX_DEPTH_M = 100.0
 MISSION_MAX_SPEED_M_S = 1.6  # full thrust (GUID_SPEED's range)
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
-
-
-def fsync_directory(path) -> None:
-    """Make a rename in ``path`` durable (POSIX: the directory entry is data of the directory)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 class GcsPeer:
@@ -104,6 +104,7 @@ class GcsPeer:
         self.mav = MavlinkPeer(link_name=str(link.url), address=address, sysid=sysid)
         self.streams = StreamScheduler(now_s)
         self.fixed = fixed  # udpout: the configured peer, never expires
+        self.told_notices = False  # the start-up notices went to it (on its first GCS HEARTBEAT)
 
     def __repr__(self) -> str:
         return f"GcsPeer({self.link.url} <-> {self.address[0]}:{self.address[1]})"
@@ -139,14 +140,24 @@ class AutopilotService:
         self._on_ready = on_ready or (lambda line: print(line, flush=True))
         self.sysid = config.sysid
         self._ratelog = RateLimitedLog(log)
+        # Problems found in the state files at start: (MAV_SEVERITY, text) for every ground station.
+        self._notices: list[tuple[int, str]] = []
         # Parameters: stored values, then command-line overrides; validated by the components.
-        self._store = ParamStore(config.state_dir / "params.json")
+        self._store = ParamStore(config.state_dir / PARAMS_FILE, unix_s=unix_s)
+        loaded = self._store.load()
+        if (text := loaded.text(PARAMS_FILE)) is not None:
+            self._notices.append((mavlink.MAV_SEVERITY_CRITICAL, text))
         self.params = ParamTable(
             tuning.param_specs(bathymetry),
             validate=tuning.validator(bathymetry),
-            stored=self._store.load(),
-            overrides=config.param_overrides(),
+            stored=loaded.values,
+            overrides=config.param_overrides(),  # a bad one raises ValueError: main() reports it
         )
+        refused = self.params.refused_stored
+        self._notices.extend((mavlink.MAV_SEVERITY_WARNING, r.text()) for r in refused[:MAX_REFUSAL_NOTICES])
+        if len(refused) > MAX_REFUSAL_NOTICES:
+            self._notices.append((mavlink.MAV_SEVERITY_WARNING, f"... and {len(refused) - MAX_REFUSAL_NOTICES} "
+                                                                f"more stored parameters refused (see the log)"))
         self.params.add_listener(self._on_param)
         self._param_protocol = ParamProtocol(self.params, self._store)
         seed_seq = np.random.SeedSequence(config.seed)
@@ -177,7 +188,7 @@ class AutopilotService:
         self.missions = VehicleMissionServer(validator=self._mission_validator(), sysid=self.sysid, compid=1,
                                              on_plan_accepted=self._persist_plan)
         self._mission_path = config.state_dir / MISSION_FILE
-        self._startup_text: tuple[int, str] | None = None
+        self._mission_unsavable: str | None = None  # why saving would overwrite a file we must keep
         self._load_stored_mission()
 
     # --- lifecycle --------------------------------------------------------------------------
@@ -545,7 +556,9 @@ class AutopilotService:
                 continue  # our own traffic looped back
             if self.missions.handles(msg):
                 try:
-                    step = self.missions.receive(msg, now_s=self._now(), peer=peer)
+                    # The address as well as the ids owns a transfer: two ground stations with
+                    # the same 255/190 on two ports must not feed one upload (issue 11).
+                    step = self.missions.receive(msg, now_s=self._now(), peer=peer, address=addr)
                 except Exception:  # a bug in the mission machine must not stop the vehicle
                     log.exception("error handling %s from %s", msg.get_type(), addr)
                     continue
@@ -557,7 +570,25 @@ class AutopilotService:
                 log.exception("error handling %s from %s", msg.get_type(), addr)
                 continue
             self._route(replies, peer)
+            if (not peer.told_notices and msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT
+                    and msg.type == mavlink.MAV_TYPE_GCS):
+                self._tell_notices(peer)
         self._wake()
+
+    def _tell_notices(self, peer: GcsPeer) -> None:
+        """The start-up notices, to one ground station, once (on its first GCS HEARTBEAT).
+
+        Per station, not broadcast: at start nobody listens, and an operator whose station
+        connects an hour later must still learn that the parameters were reset. Outside the
+        STATUSTEXT budget: a few texts per station (MAX_REFUSAL_NOTICES + 3 at most)."""
+        peer.told_notices = True
+        if not self._notices:
+            return
+        log.info("start-up notices (%d) to %s:%s", len(self._notices), peer.address[0], peer.address[1])
+        for severity, text in self._notices:
+            self._text_id = (self._text_id % 65535) + 1
+            for msg in telemetry.statustexts(severity, text, self._text_id):
+                self._send_gcs(peer, msg)
 
     def _route(self, replies: Replies, peer: GcsPeer) -> None:
         for msg in replies.to_sender:
@@ -631,30 +662,46 @@ class AutopilotService:
             max_items=MISSION_MAX_ITEMS, max_speed_m_s=MISSION_MAX_SPEED_M_S))
 
     def _load_stored_mission(self) -> None:
-        """The plan accepted before the last shutdown (or crash), if it still validates."""
+        """The plan accepted before the last shutdown (or crash), if it still validates.
+
+        A file that cannot be read is moved aside (it may be the only copy of a plan); one that
+        reads but that this map refuses stays where it is (started again with the right map, the
+        vehicle has it back), until an upload replaces it."""
         path = self._mission_path
-        for stale in path.parent.glob(f".{path.name}.*.tmp"):  # a save interrupted by a crash
-            try:
-                stale.unlink()
-                log.warning("removed %s (left by an interrupted save)", stale)
-            except OSError:
-                pass
-        if not path.exists():
+        # write_mission_file's temporaries: a save interrupted by a crash.
+        remove_stale_temporaries(path.parent, f".{glob.escape(path.name)}.*.tmp")
+        if not (path.exists() or path.is_symlink()):
             return
         try:
-            plan = read_mission_file(path).plan
-        except MissionFileError as exc:
-            log.warning("stored mission unreadable, starting with none: %s", exc)
-            self._startup_text = (mavlink.MAV_SEVERITY_WARNING, f"Stored mission unreadable, none loaded: {exc}")
+            plan = read_mission_file(path, max_bytes=MISSION_FILE_MAX_BYTES).plan
+        except Exception as exc:  # noqa: BLE001 - MissionFileError, or a reader bug: never a failed start
+            if not isinstance(exc, MissionFileError):
+                log.debug("traceback", exc_info=True)
+            problem = exc.problem if isinstance(exc, MissionFileError) else f"{type(exc).__name__}: {exc}"
+            self._mission_file_unusable(path, problem)
             return
         verdict = self.missions.load_plan(plan)
         if not verdict.accepted:
             log.warning("stored mission %s refused (%s), starting with none", path, verdict)
-            self._startup_text = (mavlink.MAV_SEVERITY_WARNING, f"Stored mission refused, none loaded: {verdict}")
+            self._notices.append((mavlink.MAV_SEVERITY_WARNING, f"Stored mission refused, none loaded: {verdict}"))
             return
         self.navigator.mission_load(plan)
         self.navigator.drain_mission_events()  # nobody to tell yet
         log.info("mission of %d items loaded from %s (opaque_id 0x%08x)", len(plan), path, plan.opaque_id)
+
+    def _mission_file_unusable(self, path, problem: str) -> None:
+        try:
+            moved = move_aside(path, unix_s=self._unix())
+        except OSError as exc:
+            self._mission_unsavable = f"{path.name} unusable and not movable ({exc.strerror or exc})"
+            log.error("stored mission %s: %s; cannot move it aside (%s): no mission, and uploads will NOT be "
+                      "saved in this run (that would overwrite it)", path, problem, exc)
+            self._notices.append((mavlink.MAV_SEVERITY_CRITICAL,
+                                  f"{path.name} unusable ({problem}) and not movable: no mission, uploads NOT saved"))
+            return
+        log.error("stored mission %s: %s; moved to %s, starting with no mission", path, problem, moved)
+        self._notices.append((mavlink.MAV_SEVERITY_CRITICAL,
+                              f"{path.name} corrupt ({problem}): moved to {moved.name}; no mission loaded"))
 
     def _home_geo(self) -> GeoPosition | None:
         home = self.navigator.home_en_m
@@ -666,6 +713,10 @@ class AutopilotService:
     def _persist_plan(self, event: PlanAccepted) -> None:
         """VehicleMissionServer's on_plan_accepted: runs BEFORE the MISSION_ACK is returned, so a
         ground station that saw ACCEPTED knows the plan is on disk."""
+        if self._mission_unsavable is not None:
+            log.error("mission accepted but not saved: %s", self._mission_unsavable)
+            self._text(mavlink.MAV_SEVERITY_WARNING, f"Mission accepted but NOT saved: {self._mission_unsavable}")
+            return
         try:
             write_mission_file(self._mission_path, event.plan, self._home_geo())  # temp, fsync, rename
             fsync_directory(self._mission_path.parent)
@@ -856,10 +907,6 @@ class AutopilotService:
         if self._gcs_watchdog.heard(self._now()) is LinkEvent.RESTORED:
             self.state.gcs_lost = False
             self._text(mavlink.MAV_SEVERITY_NOTICE, "GCS link regained")
-        if self._startup_text is not None:  # said once a ground station is there to read it
-            severity, text = self._startup_text
-            self._startup_text = None
-            self._text(severity, text)
 
     def build_message(self, msg_id: int) -> mavlink.MAVLink_message | None | str:
         if msg_id != mavlink.MAVLINK_MSG_ID_SYSTEM_TIME and msg_id not in telemetry.BUILDERS:
@@ -911,7 +958,7 @@ def main(config: ServiceConfig) -> int:
     except OSError as exc:  # e.g. a port in use
         log.error("%s", exc)
         return 1
-    except ValueError as exc:  # a stored/command-line parameter the components refuse
+    except ValueError as exc:  # a command-line parameter the components refuse (stored ones fall back)
         log.error("%s", exc)
         return 2
     finally:

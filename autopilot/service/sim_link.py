@@ -3,9 +3,19 @@
 Contract (``docs/sitl-protocol.md``, codec :mod:`sim_vehicle.hil_codec`): the autopilot sends
 HIL_ACTUATOR_CONTROLS with a frame counter (controls[15], from 1, +1 per new command); the
 simulator answers each new counter with one datagram [HIL_STATE_QUATERNION] DISTANCE_SENSOR
-[HIL_GPS] HIL_SENSOR, re-sends the same datagram for a repeated counter and resets for a lower
-one. Under lockstep nothing moves between two frames, so the autopilot's clock is the frames'
+[HIL_GPS] HIL_SENSOR, re-sends the same datagram for a repeated counter and ignores a lower one.
+Under lockstep nothing moves between two frames, so the autopilot's clock is the frames'
 ``time_usec``.
+
+Sessions: one :class:`SimSession` is one session (one autopilot process). It picks a random
+session id and, until the simulator has acknowledged it, every HIL_ACTUATOR_CONTROLS it sends
+carries a session start (``hil_codec.SESSION_START_FLAG`` in flags, the id in controls[14]):
+the simulator applies it before the command (a new session resets the world to t = 0, the
+current one again is a no-op) and leads its reply with a COMMAND_ACK echoing the id. Resending
+it until acknowledged makes the step survive lost datagrams, the sim-lost failsafe's new
+counters, and a simulator that only lets a new address take over after its previous autopilot
+fell silent. It stays inside the one packet of the command (the datagram is logged to the
+.tlog as one record); an older simulator ignores the flag and the unused control.
 
 Classifying what arrives by its absolute time (never by counting frames):
 
@@ -23,6 +33,8 @@ tlog as received and never reaches the estimator or guidance.
 from __future__ import annotations
 
 import enum
+import logging
+import secrets
 from collections import deque
 from dataclasses import dataclass
 
@@ -31,7 +43,15 @@ from pymavlink.dialects.v20 import common as mavlink
 from mission.vehicle_interface import ActuatorCommand, SensorSample
 from sim_vehicle import hil_codec
 
+log = logging.getLogger(__name__)
+
 RECENT_FRAMES = 64
+
+
+def new_session_id() -> int:
+    """A random session id in [1, 2^24]: unique per autopilot process (a seed would repeat it
+    when the same run is restarted, and the simulator would take the restart for a resend)."""
+    return 1 + secrets.randbelow(hil_codec.SESSION_ID_MAX)
 
 
 class FrameKind(enum.Enum):
@@ -56,9 +76,14 @@ class Received:
 class SimSession:
     """Frame counter, last datagram (for retransmission) and reply classification."""
 
-    def __init__(self, *, sysid: int, lockstep: bool, compid: int = mavlink.MAV_COMP_ID_AUTOPILOT1) -> None:
+    def __init__(
+        self, *, sysid: int, lockstep: bool, compid: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
+        session_id: int | None = None,
+    ) -> None:
         self.lockstep = lockstep
         self._mav = hil_codec.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.session_id = session_id if session_id is not None else new_session_id()
+        self.session_acknowledged = False  # the simulator's COMMAND_ACK for session_id seen
         self._parser = hil_codec.new_parser()
         self.counter = 0
         self._last_datagram: bytes | None = None
@@ -77,8 +102,11 @@ class SimSession:
         if self.counter > hil_codec.FRAME_COUNTER_MAX:
             # 2^24 frames = 19 days at 10 Hz; wrapping to 1 would reset the simulator.
             raise OverflowError("frame counter exhausted")
+        # The session start rides in the command (one packet, as a .tlog record must be) until
+        # the simulator has acknowledged it.
         self._last_datagram = hil_codec.encode_actuator_command(
-            cmd, self.counter, max(time_usec, 0), self.lockstep, mav=self._mav, base_mode=base_mode
+            cmd, self.counter, max(time_usec, 0), self.lockstep, mav=self._mav, base_mode=base_mode,
+            session_start=None if self.session_acknowledged else self.session_id,
         )
         self.awaiting_reply = True
         return self._last_datagram
@@ -90,6 +118,19 @@ class SimSession:
         return self._last_datagram
 
     # --- in -----------------------------------------------------------------------------------
+    def _on_ack(self, msg: mavlink.MAVLink_message) -> None:
+        ack = hil_codec.decode_session_ack(msg)
+        if ack is None or self.session_acknowledged:
+            return
+        session_id, result = ack
+        if session_id != self.session_id:
+            return  # another session's (an earlier autopilot's) acknowledgement
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self.session_acknowledged = True
+            log.info("simulator session %d acknowledged", session_id)
+        else:
+            log.warning("simulator refused session %d (MAV_RESULT %d); still asking", session_id, result)
+
     def receive(self, datagram: bytes) -> Received:
         parsed = hil_codec.parse_datagram(self._parser, datagram)
         sensor = distance = None
@@ -98,6 +139,9 @@ class SimSession:
             msg_id = msg.get_msgId()
             if msg_id == hil_codec.MSG_ID_HIL_STATE_QUATERNION:
                 continue  # truth: logged by the caller, never decoded for navigation
+            if msg_id == hil_codec.MSG_ID_COMMAND_ACK:
+                self._on_ack(msg)
+                continue
             navigation.append(msg)
             if msg_id == hil_codec.MSG_ID_HIL_SENSOR:
                 sensor = msg
