@@ -618,6 +618,7 @@ def _check_session_id(session_id: int) -> None:
 class ParsedDatagram(NamedTuple):
     messages: list[MAVLinkMessage]  # the well-formed messages, in order (unknown ids included)
     errors: list[str]  # what was wrong with the rest (bad CRC, garbage, truncated packet)
+    unparsed_bytes: int = 0  # left unparsed because ``max_frames`` was reached (not an error)
 
 
 def new_parser() -> MAVLink:
@@ -627,18 +628,32 @@ def new_parser() -> MAVLink:
     return mav
 
 
-def parse_datagram(parser: MAVLink, datagram: bytes) -> ParsedDatagram:
+def parse_datagram(parser: MAVLink, datagram: bytes, *, max_frames: int | None = None) -> ParsedDatagram:
     """Split one UDP datagram into MAVLink messages; never raises on bad input.
 
     A datagram is a complete unit: any bytes left incomplete at its end are a truncated packet,
     reported as an error and discarded, so they cannot corrupt the parse of the next datagram.
     Messages with ids outside the dialect come back as ``MAVLink_unknown`` (type ``UNKNOWN_<id>``).
+
+    ``max_frames`` bounds the work one datagram can cause (a 64 KB datagram holds ~4,700 small
+    frames): parsing stops after that many frames (good or bad) and the rest of the datagram is
+    not parsed at all; its size is returned as ``unparsed_bytes`` for the caller to count.
     """
     _reset_parser(parser)
     messages: list[MAVLinkMessage] = []
     errors: list[str] = []
+    limit = max_frames if max_frames is not None else len(datagram) + 1  # a frame is >= 1 byte
+    unparsed = 0
     try:
-        parsed = parser.parse_buffer(datagram) or []
+        # parse_buffer's own loop (parse_char(data), then parse_char(b"") until None), bounded.
+        parsed = []
+        msg = parser.parse_char(datagram)
+        while msg is not None:
+            parsed.append(msg)
+            if len(parsed) >= limit:
+                unparsed = parser.buf_len()
+                break
+            msg = parser.parse_char(b"")
     except Exception as exc:  # pymavlink raises several types on malformed input
         parsed = []
         errors.append(f"unparsable: {exc}")
@@ -648,10 +663,10 @@ def parse_datagram(parser: MAVLink, datagram: bytes) -> ParsedDatagram:
         else:
             messages.append(msg)
     leftover = parser.buf_len()
-    if leftover:
+    if leftover and not unparsed:
         errors.append(f"truncated packet ({leftover} bytes at the end of the datagram)")
     _reset_parser(parser)
-    return ParsedDatagram(messages, errors)
+    return ParsedDatagram(messages, errors, unparsed)
 
 
 def _reset_parser(parser: MAVLink) -> None:

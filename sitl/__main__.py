@@ -275,6 +275,10 @@ def summarise(name: str, bathy: BathymetryMap, flight: FlightLog, result, *, see
         "crlb_rmse_m": crlb_m,
         "closest_to_goal_m": closest,
         "arrived_by": flight.arrived_by or "time limit",
+        # What the autopilot said it did on the way (its STATUSTEXTs): routes planned again because
+        # the filter weakened, and missed final approaches flown again.
+        "replans": sum(t.startswith("Replanning") for _, t in flight.texts),
+        "go_arounds": sum(t.startswith("Missed the approach") for _, t in flight.texts),
         "duration_s": flight.flight_sim_s,
         "n_estimates": int(len(result.estimate_en_m)),
         "real_time_factor": flight.real_time_factor,

@@ -12,6 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.service import tuning
 from autopilot.service.params import (
     ParamKind,
+    ParamListTransfer,
     ParamProtocol,
     ParamSpec,
     ParamStore,
@@ -196,7 +197,13 @@ def test_protocol_list_read_set(toy, tmp_path):
     store = ParamStore(tmp_path / "params.json")
     table = make_table(toy)
     proto = ParamProtocol(table, store)
-    listing = proto.handle(mavlink.MAVLink_param_request_list_message(1, 1)).to_sender
+    out = proto.handle(mavlink.MAVLink_param_request_list_message(1, 1))
+    # Not answered inline (one datagram may hold thousands of requests): the service paces it.
+    assert out.list_requested and out.to_sender == []
+    transfer = ParamListTransfer(table.count)
+    transfer.request()
+    listing = [proto.param_value(i) for i in transfer.take(table.count + 5)]
+    assert not transfer.sending
     assert [m.param_index for m in listing] == list(range(table.count))
     assert {m.param_count for m in listing} == {table.count}
     by_name = {m.param_id: m for m in listing}
@@ -265,3 +272,22 @@ def test_spec_rejects_bad_definitions():
         ParamSpec(name="WAY_TOO_LONG_NAME_X", kind=ParamKind.REAL32, default=0, min_value=0, max_value=1)
     with pytest.raises(ValueError):
         ParamSpec(name="OUT", kind=ParamKind.REAL32, default=2, min_value=0, max_value=1)
+
+
+def test_param_list_transfer_coalesces_repeats():
+    """One list in flight per station: a repeat continues it and sends one full list more from
+    where it is (every value still goes out after the latest request); a flood of requests is
+    still one list of work."""
+    t = ParamListTransfer(5)
+    assert not t.sending and t.take(3) == []
+    t.request()
+    assert t.take(2) == [0, 1]
+    for _ in range(1000):
+        t.request()
+    assert t.coalesced == 1000 and t.remaining == 5
+    sent = []
+    while t.sending:
+        sent += t.take(2)
+    assert sent == [2, 3, 4, 0, 1]
+    t.request()  # idle again: a new list from index 0
+    assert t.take(10) == [0, 1, 2, 3, 4]

@@ -57,6 +57,9 @@ def test_report_and_goal_reached(two_runs):
     assert row["map"] == "toy" and row["planner"] == "localization-aware" and row["seeds"] == 1
     assert row["reached_goal"] == 1.0
     assert row["arrived_by"] in ("estimate", "autopilot")  # not the time limit
+    # The toy flight stays localised and its final approach is straight (replans and go-arounds
+    # are counted from the autopilot's STATUSTEXTs).
+    assert row["replans"] == 0 and row["go_arounds"] == 0
     assert row["final_error_m"] < 3.0  # estimate vs truth at arrival
     assert row["max_error_m"] < 5.0
     assert 40.0 < row["path_length_m"] < 90.0

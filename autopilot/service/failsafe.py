@@ -12,6 +12,12 @@ can go away; neither is measured in simulation time):
   FS_GCS_ENABLE (ArduSub's FS_GCS_ENABLE, reduced to the two actions an AUV can take on its own):
   0 = continue (a warning only: an AUV normally flies out of radio range), 1 = surface (only if
   armed). Like ArduSub, this watchdog only starts once a GCS heartbeat has been seen.
+
+Silence is judged by what arrived, not by the autopilot's own stalls: while the event loop is
+blocked (a long callback), nothing can be received, so a datagram queued in the socket would
+otherwise be "late" by the length of the stall. The service measures its stalls (the gap
+between wall-clock ticks beyond the expected period) and :meth:`Watchdog.excuse` takes them off
+the silence; a new arrival clears the credit.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ class Watchdog:
         self._start_s = start_s
         self._lost_when_never_heard = lost_when_never_heard
         self._state = LinkState.WAITING
+        self._excused_s = 0.0  # own loop stalls since the last arrival (not the link's silence)
 
     @property
     def state(self) -> LinkState:
@@ -49,11 +56,22 @@ class Watchdog:
     def last_heard_s(self) -> float:
         return self._last_s
 
-    def silent_for_s(self, now_s: float) -> float:
+    def _since_s(self, now_s: float) -> float:
         return now_s - (self._last_s if self._last_s > -math.inf else self._start_s)
+
+    def silent_for_s(self, now_s: float) -> float:
+        return self._since_s(now_s) - self._excused_s
+
+    def excuse(self, stall_s: float, now_s: float) -> None:
+        """The caller's loop was blocked for ``stall_s`` up to ``now_s``: not silence of the link
+        (never more than the time since the last arrival: a stall that began before it is not
+        credited twice)."""
+        if stall_s > 0:
+            self._excused_s = min(self._excused_s + stall_s, self._since_s(now_s))
 
     def heard(self, now_s: float) -> LinkEvent | None:
         self._last_s = now_s
+        self._excused_s = 0.0
         previous = self._state
         self._state = LinkState.OK
         return LinkEvent.RESTORED if previous is LinkState.LOST else None

@@ -114,6 +114,7 @@ class Replies:
     to_sender: list[mavlink.MAVLink_message] = field(default_factory=list)
     broadcast: list[mavlink.MAVLink_message] = field(default_factory=list)
     texts: list[tuple[int, str]] = field(default_factory=list)
+    param_list: bool = False  # PARAM_REQUEST_LIST: the service sends the list, paced, to the sender
 
 
 def _finite(*values: float) -> bool:
@@ -190,6 +191,7 @@ class GcsProtocol:
         out.to_sender.extend(r.to_sender)
         out.broadcast.extend(r.broadcast)
         out.texts.extend(r.texts)
+        out.param_list = out.param_list or r.list_requested
 
     def _manual_control(self, msg, peer, out: Replies) -> None:
         self._vehicle.manual_input(msg.x, msg.y, msg.z, msg.r)

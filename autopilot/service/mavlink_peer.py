@@ -29,8 +29,8 @@ class MavlinkPeer:
         self.rx_errors = 0
         self.tx_packets = 0
 
-    def parse(self, datagram: bytes) -> hil_codec.ParsedDatagram:
-        parsed = hil_codec.parse_datagram(self._parser, datagram)
+    def parse(self, datagram: bytes, *, max_frames: int | None = None) -> hil_codec.ParsedDatagram:
+        parsed = hil_codec.parse_datagram(self._parser, datagram, max_frames=max_frames)
         self.rx_messages += len(parsed.messages)
         self.rx_errors += len(parsed.errors)
         return parsed

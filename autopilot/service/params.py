@@ -3,7 +3,12 @@
 MAVLink parameter service (``en/services/parameter.md``):
 
 - PARAM_REQUEST_LIST -> one PARAM_VALUE per parameter (id <= 16 chars, float value, type,
-  count, index), to the requester;
+  count, index), to the requester, paced: :meth:`ParamProtocol.handle` only says a list was
+  asked for (``ParamReplies.list_requested``) and the I/O layer keeps one
+  :class:`ParamListTransfer` per ground station, sent a few values per tick (as ArduPilot
+  streams the list from its update loop instead of inside the request's handler); a repeat
+  while a transfer is running is coalesced into it, so no number of requests queues more than
+  one list per station;
 - PARAM_REQUEST_READ by name (``param_index`` = -1) or by index -> that PARAM_VALUE;
 - PARAM_SET -> PARAM_VALUE broadcast to every ground station: the new value when accepted, the
   OLD value plus a STATUSTEXT naming the problem when refused (NaN, out of range, not an
@@ -420,6 +425,43 @@ class ParamReplies:
     to_sender: list[mavlink.MAVLink_message]
     broadcast: list[mavlink.MAVLink_message]
     texts: list[tuple[int, str]]  # (MAV_SEVERITY, text) to broadcast as STATUSTEXT
+    list_requested: bool = False  # PARAM_REQUEST_LIST: start/extend the sender's ParamListTransfer
+
+
+class ParamListTransfer:
+    """One ground station's PARAM_REQUEST_LIST transfer, as a two-state machine.
+
+    IDLE (``remaining == 0``) -> :meth:`request` -> SENDING: :meth:`take` hands out the next
+    indices, at most ``budget`` per call, wrapping around, until ``count`` values have gone.
+    A request while SENDING neither queues a second list nor restarts at index 0 (a station
+    flooding requests would then never get past the first values): it continues from where the
+    transfer is and sends ``count`` more, so every value still goes out at least once after the
+    station's latest request, and the work per station is one list however many requests came.
+    """
+
+    def __init__(self, count: int) -> None:
+        self.count = count
+        self._next = 0
+        self.remaining = 0
+        self.coalesced = 0  # requests that arrived while SENDING (for logs/tests)
+
+    @property
+    def sending(self) -> bool:
+        return self.remaining > 0
+
+    def request(self) -> None:
+        if self.sending:
+            self.coalesced += 1
+        else:
+            self._next = 0
+        self.remaining = self.count
+
+    def take(self, budget: int) -> list[int]:
+        n = max(0, min(budget, self.remaining))
+        out = [(self._next + i) % self.count for i in range(n)] if self.count else []
+        self._next = (self._next + n) % self.count if self.count else 0
+        self.remaining -= n
+        return out
 
 
 class ParamProtocol:
@@ -443,7 +485,9 @@ class ParamProtocol:
         out = ParamReplies([], [], [])
         msg_id = msg.get_msgId()
         if msg_id == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
-            out.to_sender.extend(self.param_value(i) for i in range(self._table.count))
+            # Not answered here: ~20 PARAM_VALUEs per request, and one datagram can hold
+            # thousands of requests. The service paces the list (ParamListTransfer).
+            out.list_requested = True
         elif msg_id == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
             index = msg.param_index if msg.param_index >= 0 else self._table.index_of(_param_name(msg.param_id))
             if index is not None and 0 <= index < self._table.count:

@@ -9,8 +9,14 @@ One event loop runs everything:
   milliseconds on the built-in maps, and so happens at a frame boundary, which keeps lockstep
   runs deterministic);
 - a 10 ms wall-clock tick: retransmission of an unanswered frame (``retransmit_s``), keep-alive
-  resends while holding or while the simulator is lost (``keepalive_s``), watchdogs, telemetry
-  streams, peer expiry and tlog flushes.
+  resends while holding or while the simulator is lost (``keepalive_s``), watchdogs (credited
+  with the loop's own stalls), telemetry streams, paced PARAM_REQUEST_LIST transfers, peer
+  expiry and tlog flushes.
+
+Ground-station datagrams do bounded work (issue 11): at most MAX_FRAMES_PER_DATAGRAM frames are
+parsed, each peer has a frame budget, PARAM_REQUEST_LIST only starts (or extends) the peer's one
+list transfer; an address takes a peer slot once it sent a well-formed message, and a full
+table evicts its least recently heard peer.
 
 Missions: :class:`mission.mission_protocol.VehicleMissionServer` is the vehicle's end of the
 mission protocol (wired as ``docs/missions.md`` says): ground-station messages in its
@@ -60,7 +66,7 @@ from autopilot.service.gcs_protocol import GcsProtocol, Replies
 from autopilot.service.links import Address, DatagramEndpoint, LinkUrl, bind_host_for, open_endpoint
 from autopilot.service.mavlink_peer import MavlinkPeer
 from autopilot.service.navigator import ZERO_COMMAND, ActiveRoute, GoalRefused, ManualInput, Navigator
-from autopilot.service.params import ParamProtocol, ParamStore, ParamTable
+from autopilot.service.params import ParamListTransfer, ParamProtocol, ParamStore, ParamTable
 from autopilot.service.state_files import fsync_directory, move_aside, remove_stale_temporaries
 from autopilot.service.ratelimit import RateLimitedLog, TokenBucket
 from autopilot.service.sim_link import FrameKind, Received, SimSession
@@ -93,16 +99,34 @@ MISSION_FILE_MAX_BYTES = 4 << 20
 MISSION_MAX_DEPTH_M = 100.0
 MISSION_MAX_SPEED_M_S = 1.6  # full thrust (GUID_SPEED's range)
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+# Bounded work per ground-station datagram and per peer (issue 11: one 64 KB datagram held 4,679
+# PARAM_REQUEST_LISTs and stalled the loop for seconds). A real GCS sends a few frames per
+# datagram and tens per second; the rest is parsed no further, counted and logged rate-limited.
+MAX_FRAMES_PER_DATAGRAM = 32
+PEER_FRAMES_PER_S = 500.0  # sustained, per peer (TokenBucket)
+PEER_FRAMES_BURST = 200.0
+# PARAM_REQUEST_LIST is answered from the tick, paced (ArduPilot streams the list from its
+# update loop too): per peer and in total per 10 ms tick, round-robin over the peers, so a
+# ~20-value list takes ~40 ms and no station's list can delay another's by more than a tick.
+PARAM_VALUES_PER_PEER_PER_TICK = 5
+PARAM_VALUES_PER_TICK = 40
+# A tick later than this is the loop's own stall (a long callback), not link silence: the
+# watchdogs are credited with it (failsafe.Watchdog.excuse). Scheduling jitter stays below it.
+STALL_THRESHOLD_S = 0.1
 
 
 class GcsPeer:
     """A ground station on one link: parser/packer plus its own stream intervals."""
 
-    def __init__(self, link: GcsLink, address: Address, sysid: int, now_s: float, *, fixed: bool) -> None:
+    def __init__(self, link: GcsLink, address: Address, sysid: int, now_s: float, *, fixed: bool,
+                 param_count: int, clock_s: Callable[[], float] = time.monotonic) -> None:
         self.link = link
         self.address = address
         self.mav = MavlinkPeer(link_name=str(link.url), address=address, sysid=sysid)
         self.streams = StreamScheduler(now_s)
+        self.param_list = ParamListTransfer(param_count)  # at most one list in flight per peer
+        self.frame_budget = TokenBucket(rate_per_s=PEER_FRAMES_PER_S, burst=PEER_FRAMES_BURST, clock_s=clock_s)
+        self.dropped_frames = 0  # over MAX_FRAMES_PER_DATAGRAM or the frame budget
         self.fixed = fixed  # udpout: the configured peer, never expires
         self.told_notices = False  # the start-up notices went to it (on its first GCS HEARTBEAT)
 
@@ -182,6 +206,8 @@ class AutopilotService:
         self._sim_endpoint: DatagramEndpoint | None = None
         self._sim_addr: Address = (config.sim.ip, config.sim.port)
         self._links: list[GcsLink] = []
+        self._last_tick_s: float | None = None  # for measuring the loop's own stalls
+        self._param_rr = 0  # round-robin start over the peers sending a parameter list
         tlog_path = config.tlog_path or config.state_dir / time.strftime("lauv-autopilot-%Y%m%d-%H%M%S.tlog")
         self.tlog = TlogWriter(tlog_path, clock_s=unix_s)
         # Missions (docs/missions.md, "Integrating into the autopilot service").
@@ -209,7 +235,7 @@ class AutopilotService:
             link_box.append(link)
             if url.scheme == "udpout":
                 addr = (url.ip, url.port)
-                link.peers[addr] = GcsPeer(link, addr, self.sysid, now, fixed=True)
+                link.peers[addr] = self._new_peer(link, addr, now, fixed=True)
             self._links.append(link)
         log.info(
             "map %s, sysid %d, %s, tlog %s, sim %s, gcs %s",
@@ -443,6 +469,7 @@ class AutopilotService:
 
     def _tick(self) -> None:
         now = self._now()
+        self._credit_stall(now)
         if self._sim_watchdog.poll(now) is LinkEvent.LOST:
             self._sim_lost()
         self._resend_if_due(now)
@@ -453,10 +480,25 @@ class AutopilotService:
         self._refresh_state()
         self._publish_status()
         self._streams(now)
+        self._send_param_lists()
         self._expire_peers(now)
         if now - self._last_flush_s >= TLOG_FLUSH_S:
             self.tlog.flush()
             self._last_flush_s = now
+
+    def _credit_stall(self, now: float) -> None:
+        """Take the loop's own stall off the watchdogs' silence (issue 11: a stalled loop cannot
+        receive, so a link that kept sending looked silent and the failsafes fired)."""
+        last, self._last_tick_s = self._last_tick_s, now
+        if last is None:
+            return
+        gap = now - last
+        if gap > STALL_THRESHOLD_S:
+            stall = gap - TICK_S
+            self._sim_watchdog.excuse(stall, now)
+            self._gcs_watchdog.excuse(stall, now)
+            self._ratelog(logging.WARNING, "loop-stall", "event loop blocked for %.2f s: not counted as link silence",
+                          stall)
 
     def _resend_if_due(self, now: float) -> None:
         since = now - self._last_sim_send_s
@@ -535,22 +577,59 @@ class AutopilotService:
         )
 
     # --- ground stations ----------------------------------------------------------------------
+    def _new_peer(self, link: GcsLink, addr: Address, now: float, *, fixed: bool) -> GcsPeer:
+        return GcsPeer(link, addr, self.sysid, now, fixed=fixed, param_count=self.params.count, clock_s=self._now)
+
+    def _admit(self, link: GcsLink, peer: GcsPeer, now: float) -> bool:
+        """A new address that sent a well-formed message takes a slot. When the table is full
+        the least recently heard peer is evicted (issue 11: seven ports heartbeating every 5 s
+        locked a new ground station out for 35 s); a station evicted by mistake is re-admitted
+        on its next datagram (1 Hz heartbeats), with default stream intervals."""
+        if len(link.peers) >= self.config.max_gcs_peers_per_link:
+            evictable = [p for p in link.peers.values() if not p.fixed]
+            if not evictable:
+                self._ratelog(logging.WARNING, f"peers:{link.url}", "%s: peer table full, ignoring %s",
+                              link.url, peer.address)
+                return False
+            oldest = min(evictable, key=lambda p: p.mav.last_heard_s)
+            del link.peers[oldest.address]
+            self._ratelog(logging.WARNING, f"evict:{link.url}",
+                          "%s: peer table full (%d): dropped %s:%s (silent %.1f s) for %s:%s", link.url,
+                          self.config.max_gcs_peers_per_link, oldest.address[0], oldest.address[1],
+                          now - oldest.mav.last_heard_s, peer.address[0], peer.address[1])
+        link.peers[peer.address] = peer
+        log.info("ground station %s:%s on %s", peer.address[0], peer.address[1], link.url)
+        return True
+
     def _on_gcs_datagram(self, link: GcsLink, data: bytes, addr: Address) -> None:
         now = self._now()
         peer = link.peers.get(addr)
+        known = peer is not None
         if peer is None:
-            if len(link.peers) >= self.config.max_gcs_peers_per_link:
-                self._ratelog(logging.WARNING, f"peers:{link.url}", "%s: too many peers, ignoring %s", link.url, addr)
-                return
-            peer = GcsPeer(link, addr, self.sysid, now, fixed=False)
-            link.peers[addr] = peer
-            log.info("ground station %s:%s on %s", addr[0], addr[1], link.url)
-        peer.mav.last_heard_s = now
-        parsed = peer.mav.parse(data)
+            # Not in the table until it sends one well-formed message: garbage takes no slot.
+            peer = self._new_peer(link, addr, now, fixed=False)
+        parsed = peer.mav.parse(data, max_frames=MAX_FRAMES_PER_DATAGRAM)
         if parsed.errors:
             self.state.comm_errors += len(parsed.errors)
             self._ratelog(logging.INFO, f"gcs-malformed:{addr}", "malformed datagram from %s: %s", addr, parsed.errors[0])
-        for msg in parsed.messages:
+        if not parsed.messages:
+            return  # nothing heard: garbage neither refreshes a peer nor keeps it alive
+        if not known and not self._admit(link, peer, now):
+            return
+        peer.mav.last_heard_s = now
+        messages = parsed.messages
+        for taken, msg in enumerate(messages):
+            if not peer.frame_budget.take():
+                messages = messages[:taken]
+                break
+        dropped = len(parsed.messages) - len(messages)
+        if dropped or parsed.unparsed_bytes:
+            peer.dropped_frames += dropped
+            self._ratelog(logging.WARNING, f"gcs-flood:{addr}",
+                          "flood from %s: %d frames over budget dropped, %d bytes past %d frames not parsed "
+                          "(%d dropped from this peer so far)", addr, dropped, parsed.unparsed_bytes,
+                          MAX_FRAMES_PER_DATAGRAM, peer.dropped_frames)
+        for msg in messages:
             self.tlog.write_message(msg)
             if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == 1:
                 continue  # our own traffic looped back
@@ -570,6 +649,8 @@ class AutopilotService:
                 log.exception("error handling %s from %s", msg.get_type(), addr)
                 continue
             self._route(replies, peer)
+            if replies.param_list:
+                peer.param_list.request()  # sent paced from the tick (_send_param_lists)
             if (not peer.told_notices and msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT
                     and msg.type == mavlink.MAV_TYPE_GCS):
                 self._tell_notices(peer)
@@ -635,6 +716,22 @@ class AutopilotService:
                 msg = cache[msg_id]
                 if msg is not None:
                     self._send_gcs(peer, msg)
+
+    def _send_param_lists(self) -> None:
+        """The running PARAM_REQUEST_LIST transfers: round-robin over the peers, at most
+        PARAM_VALUES_PER_PEER_PER_TICK each and PARAM_VALUES_PER_TICK in all."""
+        sending = [p for p in self._peers() if p.param_list.sending]
+        if not sending:
+            return
+        start = self._param_rr % len(sending)
+        self._param_rr = start + 1
+        budget = PARAM_VALUES_PER_TICK
+        for peer in sending[start:] + sending[:start]:
+            if budget <= 0:
+                break
+            for index in peer.param_list.take(min(PARAM_VALUES_PER_PEER_PER_TICK, budget)):
+                self._send_gcs(peer, self._param_protocol.param_value(index))
+                budget -= 1
 
     def _build(self, msg_id: int, wall_s: float) -> mavlink.MAVLink_message | None:
         if msg_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
