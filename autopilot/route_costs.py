@@ -132,9 +132,7 @@ def escape_cells(
                 best, best_d = (r, c), distance_m[r, c]
         if best is None:
             return None
-        cell = best
+        cell = best  # the distance strictly increases, so the climb ends
         path.append(cell)
-        if len(path) > rows * cols:  # cannot happen (the distance strictly increases); a guard
-            return None
     return path
 

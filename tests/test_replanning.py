@@ -91,8 +91,10 @@ def test_forced_spread_triggers_exactly_one_replan_and_a_statustext():
 
 def test_replanning_off_keeps_the_route():
     loop, t0, route_id = forced_spread_loop(seed=1, PLN_REPLAN=0)
+    spreads = []
     while loop.t < t0 + 5.0:
         loop.step()
-    assert loop.nav.estimate.spread_m > 30.0 or loop.nav.replans == 0
+        spreads.append(loop.nav.estimate.spread_m)
+    assert max(spreads) > 30.0  # the premise: it did weaken past PLN_REPLAN_SPRD
     assert loop.nav.replans == 0 and loop.nav.active_route.route_id == route_id
     assert not [x for _, x in loop.texts(t0) if x.startswith("Replan")]

@@ -10,20 +10,14 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from test_sitl_failsafe import _arm, work  # noqa: F401  (work is a fixture)
+
 from sim_vehicle import hil_codec
 from sitl.gcs_client import GcsClient
 from sitl.processes import start_autopilot, start_sim
 
 GUIDED = 4
 MAX_UDP_PAYLOAD = 65507
-
-
-@pytest.fixture
-def work(tmp_path):
-    children = []
-    yield tmp_path, children
-    for child in reversed(children):
-        child.stop()
 
 
 def _start(tmp, children, *extra: str):
@@ -36,14 +30,6 @@ def _start(tmp, children, *extra: str):
     )
     children.append(ap)
     return ap, ap_ready.udpin_port()
-
-
-def _arm(gcs: GcsClient, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while (ack := gcs.arm()).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED:
-        assert time.monotonic() < deadline, gcs.texts[-3:]
-        gcs.poll(0.1)
-    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
 
 
 def _raw_socket() -> socket.socket:

@@ -180,15 +180,14 @@ class _ServiceCore(AutopilotCore):
 
     def set_route(self, waypoints_en_m, *, cruise_speed_m_s: float | None = None,
                   acceptance_radius_m: float | None = None) -> None:
-        super().set_route(waypoints_en_m)
         changes = {}
         if cruise_speed_m_s is not None:
             changes["cruise_speed_m_s"] = float(cruise_speed_m_s)
         if acceptance_radius_m is not None:
             changes["acceptance_radius_m"] = float(acceptance_radius_m)
-        guidance = replace(self.config.guidance, **changes)
-        if guidance != self.config.guidance:
-            self._follower = WaypointFollower(waypoints_en_m, guidance)
+        super().set_route(waypoints_en_m)  # resets what the core keeps of the previous route
+        if changes:
+            self._follower = WaypointFollower(waypoints_en_m, replace(self.config.guidance, **changes))
 
 
 class Navigator:
