@@ -7,7 +7,6 @@ from __future__ import annotations
 import socket
 import time
 
-import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from test_sitl_failsafe import _arm, work  # noqa: F401  (work is a fixture)
