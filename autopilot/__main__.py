@@ -20,6 +20,7 @@ from pathlib import Path
 from autopilot.service.config import DEFAULT_GCS_URLS, GCS_FAILSAFE_ACTIONS, ServiceConfig, default_state_dir
 from autopilot.service.links import LinkUrl, LinkUrlError, parse_link_url
 from mission.cli_types import int_in as _int_in, non_negative as _non_negative, positive as _positive
+from mission.signing import SigningKeyError, load_key_file
 from telemetry.options import DEFAULT_ENDPOINT, add_zenoh_arguments, options_or_exit
 
 
@@ -38,6 +39,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "port 0 = OS-chosen) or udpout://HOST:PORT (send to a listening GCS) "
                         f"(default: {' and '.join(DEFAULT_GCS_URLS)}, as PX4 SITL)")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback addresses")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key: a file of 32 raw bytes, 64 hex digits, or 'passphrase:WORD' "
+                        "(MAVProxy's 'signing key WORD'); ground stations must then sign, unsigned, wrongly signed "
+                        "and replayed frames are refused (default: the key a SETUP_SIGNING stored, else off)")
+    p.add_argument("--require-signing", action="store_true",
+                   help="refuse to start without a signing key, and refuse SETUP_SIGNING's 'signing off'")
+    p.add_argument("--secure-gcs", action="append", metavar="URL", default=None,
+                   help="a loopback ground-station link (udpin:// or udpout://, repeatable) trusted like "
+                        "ArduPilot's USB port: SETUP_SIGNING is accepted there, and unsigned frames")
     p.add_argument("--map", default="toy", metavar="NAME|FILE", help="bathymetry map (default toy; must match the sim's)")
     p.add_argument("--sysid", type=_int_in(1, 255), default=1, metavar="N", help="MAVLink system id (default 1)")
     p.add_argument("--state-dir", type=Path, default=None, metavar="DIR",
@@ -81,6 +91,18 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
             gcs.append(parse_link_url(text, schemes=("udpin", "udpout"), allow_remote=a.allow_remote))
         except LinkUrlError as exc:
             parser.error(f"argument --gcs: {exc}")
+    secure: list[LinkUrl] = []
+    for text in a.secure_gcs or ():
+        try:
+            secure.append(parse_link_url(text, schemes=("udpin", "udpout"), allow_remote=False))
+        except LinkUrlError as exc:
+            parser.error(f"argument --secure-gcs: {exc} (a secure link is loopback only)")
+    signing_key = None
+    if a.signing_key is not None:
+        try:
+            signing_key = load_key_file(a.signing_key)
+        except SigningKeyError as exc:
+            parser.error(f"argument --signing-key: {exc}")
     zenoh_options = options_or_exit(parser, a)
     try:
         config = ServiceConfig(
@@ -99,6 +121,10 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
             gcs_failsafe=a.gcs_failsafe,
             gcs_timeout_s=a.gcs_timeout,
             sim_timeout_s=a.sim_timeout,
+            signing_key=signing_key,
+            signing_key_source=str(a.signing_key) if a.signing_key is not None else None,
+            require_signing=a.require_signing,
+            secure_gcs=tuple(secure),
         )
     except ValueError as exc:
         parser.error(str(exc))

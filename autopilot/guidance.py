@@ -33,7 +33,7 @@ Everything here acts on the *estimated* pose handed in by the caller; nothing re
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -157,6 +157,11 @@ class WaypointFollower:
         self._last_theta_rad: float | None = None
         self._arrival_distance_m = math.nan
         self._arrival_missed = False
+
+    def set_cruise_speed(self, cruise_speed_m_s: float) -> None:
+        """Fly the rest of the route at this speed (a GCS's DO_CHANGE_SPEED): the route and the
+        follower's progress along it are kept."""
+        self._params = replace(self._params, cruise_speed_m_s=float(cruise_speed_m_s))
 
     @property
     def waypoints_en_m(self) -> np.ndarray:

@@ -621,9 +621,17 @@ def _fmt_en(en_m: np.ndarray) -> str:
     return f"({en_m[0]:g}, {en_m[1]:g})"
 
 
+def check_endpoint(bathymetry: BathymetryMap, en_m, what: str, *, vehicle_depth_m: float,
+                   clearance_m: float) -> None:
+    """The planner's own checks of a route's end (finite, on the map, deep enough in its cell)
+    without planning: one cell, microseconds, so a goal can be refused at once (the service's
+    goal pacing). Raises PlanningError with the message planning would give."""
+    _snap(bathymetry, None, en_m, what, vehicle_depth_m, clearance_m)
+
+
 def _snap(
     bathymetry: BathymetryMap,
-    traversable: np.ndarray,
+    traversable: np.ndarray | None,
     en_m,
     what: str,
     vehicle_depth_m: float,
@@ -640,8 +648,10 @@ def _snap(
             f"{what} {_fmt_en(en)} is off the map {bathymetry.name!r} "
             f"(east {e0:g}..{e1:g} m, north {n0:g}..{n1:g} m)"
         )
-    if not traversable[cell]:
-        depth = bathymetry.depth_m[cell]
+    depth = bathymetry.depth_m[cell]
+    deep_enough = traversable[cell] if traversable is not None else (
+        bool(np.isfinite(depth)) and depth >= vehicle_depth_m + clearance_m)  # BathymetryMap.traversable
+    if not deep_enough:
         why = "no depth data (land or missing)" if not np.isfinite(depth) else f"seafloor {depth:.1f} m deep"
         raise PlanningError(
             f"{what} {_fmt_en(en)} (cell {cell}) is not traversable: {why}, need >= "

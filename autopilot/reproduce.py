@@ -41,7 +41,7 @@ from autopilot.localizer import ParticleFilterParams
 from autopilot.planner import PAYOFFS, PlannedRoute, PlannerParams, plan_route, plan_shortest_route
 from mission import builtin_maps
 from mission.bathymetry import MapError
-from mission.cli_types import non_negative, positive
+from mission.cli_types import non_negative, plain_help, positive
 from mission.flight_profile import PROFILES, profile_for
 from mission.maps import load_map
 from sim_vehicle.lockstep import seed_streams
@@ -422,7 +422,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="lauv-reproduce", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="lauv-reproduce", description=plain_help(__doc__))
     ap.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output directory (default out/reproduce)")
     ap.add_argument("--seeds", type=int, default=20, help="seeds per scenario (default 20)")
     ap.add_argument("--scenario", action="append", choices=SCENARIO_NAMES, help="scenario to run (repeatable; default all)")

@@ -8,6 +8,12 @@
 # over the bridge network below, so every command that uses one says --allow-remote. Host ports
 # are published on the host's loopback only; remove "127.0.0.1:" to expose them to a network.
 # The LAUV services use fixed addresses because lauv-autopilot --sim takes an IP literal.
+#
+# MAVLink signing: the autopilot's ground-station port is reachable beyond its container, so it
+# requires signing (--require-signing) with the key of the compose secret below, a file on the
+# host (docker/README.md): LAUV_SIGNING_KEY_FILE, default docker/signing.key, e.g.
+#   printf 'passphrase:%s\n' "$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')" > docker/signing.key
+# (then `signing key <that passphrase>` in MAVProxy, or lauv-mission --signing-key docker/signing.key).
 name: lauv
 
 x-lauv: &lauv
@@ -84,6 +90,9 @@ services:
       - "1"
       - --state-dir
       - /var/lib/lauv/lauv-autopilot
+      - --signing-key
+      - /run/secrets/mavlink_signing_key  # the compose secret (a file, mounted read-only)
+      - --require-signing  # no key, no start: the port is published
       - --zenoh-mode
       - peer
       - --zenoh-connect
@@ -99,7 +108,9 @@ services:
       start_period: 60s
       start_interval: 2s
     ports:
-      - "127.0.0.1:14551:14551/udp"  # ground station (QGroundControl, MAVProxy)
+      - "127.0.0.1:14551:14551/udp"  # ground station (QGroundControl, MAVProxy), signed with the secret's key
+    secrets:
+      - mavlink_signing_key
     volumes:
       - lauv-state:/var/lib/lauv  # params.json and the tlogs survive the container
     depends_on:
@@ -142,3 +153,7 @@ networks:
 
 volumes:
   lauv-state:
+
+secrets:
+  mavlink_signing_key:
+    file: ${LAUV_SIGNING_KEY_FILE:-./signing.key}  # relative to this file: docker/signing.key

@@ -13,7 +13,12 @@ of retries, each waiting for COMMAND_ACK.
 Exit codes (also in ``--help``): 0 success, 1 other error (e.g. the link cannot be opened),
 2 bad file or arguments (the message names the line or JSON path and the field), 3 refused by the
 vehicle (the MAV_MISSION_* or MAV_RESULT_* name is printed), 4 timeout (no answer, or the vehicle
-cancelled the transfer), 5 no vehicle (no HEARTBEAT within ``--heartbeat-timeout``), 130 interrupted.
+cancelled the transfer), 5 no vehicle (no HEARTBEAT within ``--heartbeat-timeout``), 6 signing
+mismatch (the vehicle signs and we have no ``--signing-key``, or its frames fail our key's check),
+130 interrupted.
+
+Signing (``--signing-key FILE``, :mod:`mission.signing`, the same implementation the autopilot
+uses): every frame we send is signed, and the vehicle's frames must carry a valid signature.
 """
 
 from __future__ import annotations
@@ -43,6 +48,14 @@ from mission.mission_protocol import (
     Step,
     opaque_id_of,
 )
+from mission.signing import (
+    Refusal,
+    SigningKeyError,
+    SigningState,
+    describe_refusals,
+    frame_is_signed,
+    load_key_file,
+)
 from mission.statustext import StatustextAssembler
 
 log = logging.getLogger(__name__)
@@ -53,6 +66,7 @@ EXIT_BAD_INPUT = 2
 EXIT_REFUSED = 3
 EXIT_TIMEOUT = 4
 EXIT_NO_VEHICLE = 5
+EXIT_SIGNING = 6
 EXIT_INTERRUPTED = 130
 
 VEHICLE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -82,6 +96,7 @@ class CliConfig:
     count: int | None = None
     duration_s: float | None = None
     log_level: str = "WARNING"
+    signing_key: bytes | None = field(default=None, repr=False)  # never printed
 
     def __post_init__(self) -> None:
         if self.action in ("upload", "download") and self.file is None:
@@ -554,6 +569,8 @@ exit codes:
   3  refused by the vehicle (the MAV_MISSION_* or MAV_RESULT_* name is printed)
   4  timeout: no answer, or the vehicle cancelled the transfer (MAV_MISSION_OPERATION_CANCELLED)
   5  no vehicle: no HEARTBEAT from component 1 within --heartbeat-timeout
+  6  signing mismatch: the vehicle signs (MAVLink 2) and no --signing-key was given, or its
+     frames fail the check of the key given (a wrong key, or a vehicle that does not sign)
   130 interrupted (a running transfer is cancelled first)
 
 files: upload reads QGroundControl .plan or QGC WPL 110 (.waypoints/.txt), recognised by content;
@@ -570,6 +587,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="udpout://HOST:PORT (send to a vehicle listening there, e.g. the autopilot's udpin port) "
                         "or udpin://HOST:PORT (listen for a vehicle sending to us; port 0 = any, printed on stderr)")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback addresses")
+    p.add_argument("--signing-key", type=Path, metavar="FILE",
+                   help="sign with this MAVLink 2 key and accept only frames signed with it: a file of 32 raw bytes, "
+                        "64 hex digits or 'passphrase:WORD' (MAVProxy's 'signing key WORD')")
     p.add_argument("--target-system", type=int, metavar="N", help="the vehicle's system id (default: the first seen)")
     p.add_argument("--heartbeat-timeout", type=float, default=3.0, metavar="S",
                    help="wait this long for the vehicle's HEARTBEAT (default 3 s)")
@@ -597,6 +617,12 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_config(argv: list[str] | None = None) -> CliConfig:
     parser = build_parser()
     args = parser.parse_args(argv)
+    signing_key = None
+    if args.signing_key is not None:
+        try:
+            signing_key = load_key_file(args.signing_key)
+        except SigningKeyError as exc:
+            parser.error(f"argument --signing-key: {exc}")  # exits 2
     try:
         url = parse_link_url(args.connect, allow_remote=args.allow_remote)
         return CliConfig(
@@ -604,7 +630,7 @@ def parse_config(argv: list[str] | None = None) -> CliConfig:
             force=getattr(args, "force", False), target_system=args.target_system,
             heartbeat_timeout_s=args.heartbeat_timeout, command_timeout_s=args.command_timeout,
             command_retries=args.command_retries, count=getattr(args, "count", None),
-            duration_s=getattr(args, "duration", None), log_level=args.log_level,
+            duration_s=getattr(args, "duration", None), log_level=args.log_level, signing_key=signing_key,
         )
     except (LinkUrlError, ValueError) as exc:
         parser.error(str(exc))  # exits 2
@@ -640,8 +666,9 @@ def main(config: CliConfig, *, out: IO[str] | None = None, err: IO[str] | None =
         plan_file = _load_for_upload(config.file, err)
         if plan_file is None:
             return EXIT_BAD_INPUT
+    signing = SigningState(config.signing_key)
     try:
-        link = MavlinkUdpLink(config.url, sysid=GCS_SYSID, compid=MISSIONPLANNER_COMPID, clock=clock)
+        link = MavlinkUdpLink(config.url, sysid=GCS_SYSID, compid=MISSIONPLANNER_COMPID, clock=clock, signing=signing)
     except OSError as exc:
         print(f"cannot open {config.url}: {exc.strerror or exc}", file=err)
         return EXIT_ERROR
@@ -652,10 +679,26 @@ def main(config: CliConfig, *, out: IO[str] | None = None, err: IO[str] | None =
         try:
             session.wait_for_vehicle(config.heartbeat_timeout_s)
         except NoVehicle as exc:
-            print(f"no vehicle: {exc}", file=err)
+            if signing.counts.refused_total:
+                print(f"signing mismatch: no vehicle frame passed the --signing-key check "
+                      f"({describe_refusals(signing.counts)} frames refused): "
+                      + ("the vehicle does not sign (it has no key, or another link); "
+                         if signing.counts.refused_total == signing.counts.refused[Refusal.UNSIGNED]
+                         else "a wrong key? ")
+                      + "use the vehicle's key", file=err)
+                return EXIT_SIGNING
+            hint = (" (with --signing-key: a vehicle with another key never answers frames signed with this one)"
+                    if signing.active else "")
+            print(f"no vehicle: {exc}{hint}", file=err)
             return EXIT_NO_VEHICLE
         except KeyboardInterrupt:
             return EXIT_INTERRUPTED
+        heartbeat = session.latest.get(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+        if not signing.active and heartbeat is not None and frame_is_signed(heartbeat):
+            # It would refuse every unsigned frame of ours: say so now instead of timing out.
+            print(f"signing mismatch: system {session.target_system} signs its messages (MAVLink 2 signing) and "
+                  "refuses unsigned ones; give its key with --signing-key FILE", file=err)
+            return EXIT_SIGNING
         log.info("vehicle: system %d", session.target_system)
         try:
             if config.action == "upload":

@@ -15,6 +15,10 @@ One pymavlink dialect parser per link (MAVLink parsing is stateful); each datagr
 a unit (state reset before and after), so a truncated packet cannot swallow the next datagram.
 Packing advances our sequence number (``msg.pack`` alone does not). Time comes from an injected
 clock so that the callers' timeouts are testable.
+
+Signing: with a :class:`mission.signing.SigningState` (``signing=``) every frame we send is signed
+and the peer's frames are checked (the state counts what it refuses); without one, or with a
+state that has no key, nothing is signed and signed frames are accepted unchecked.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from collections.abc import Callable
 from pymavlink.dialects.v20 import common as mavlink
 
 from mission.link_url import LinkUrl, LinkUrlError, is_loopback_host, parse_link_url
+from mission.signing import SigningState
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +75,8 @@ def parse_datagram(parser: mavlink.MAVLink, data: bytes) -> tuple[list[mavlink.M
 class MavlinkUdpLink:
     """One UDP socket speaking MAVLink 2 as (``sysid``, ``compid``); blocking with timeouts."""
 
-    def __init__(self, url: LinkUrl, *, sysid: int, compid: int, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, url: LinkUrl, *, sysid: int, compid: int, clock: Callable[[], float] = time.monotonic,
+                 signing: SigningState | None = None) -> None:
         self.url = url
         self.clock = clock
         family = socket.AF_INET6 if url.is_ipv6 else socket.AF_INET
@@ -92,6 +98,10 @@ class MavlinkUdpLink:
         self._sock.setblocking(False)
         self._packer = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._parser = new_parser()
+        self.signing = signing
+        if signing is not None:
+            signing.attach(self._packer)
+            signing.attach(self._parser)
         self.rx_errors = 0
         self.tx_packets = 0
 

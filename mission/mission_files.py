@@ -67,7 +67,7 @@ PLAN_FILE_VERSION = 1  # top-level "version" QGroundControl writes
 PLAN_MISSION_VERSION = 2  # "mission.version"
 PLAN_GEOFENCE_VERSION = 2
 PLAN_RALLY_VERSION = 2
-MAV_AUTOPILOT_GENERIC = 0
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3  # the vehicle identifies as ArduSub does, so QGroundControl opens its plans as ArduSub's
 MAV_TYPE_SUBMARINE = 12
 # 65535 items of a .plan written with indent 4 are about 26 MB; 32 MiB admits the largest mission
 # the protocol can carry and refuses the file that would exhaust memory.
@@ -411,7 +411,7 @@ def write_qgc_plan(plan: MissionPlan, home: GeoPosition | None = None) -> str:
         "groundStation": "lauv-mission",
         "mission": {
             "cruiseSpeed": 1,
-            "firmwareType": MAV_AUTOPILOT_GENERIC,
+            "firmwareType": MAV_AUTOPILOT_ARDUPILOTMEGA,
             "hoverSpeed": 1,
             "items": items,
             "plannedHomePosition": planned_home,
@@ -474,9 +474,19 @@ def write_mission_file(path: str | os.PathLike[str], plan: MissionPlan, home: Ge
                        fmt: FileFormat | None = None) -> None:
     """Write atomically (temporary file in the same directory, fsync, rename): never half a file."""
     fmt = fmt or format_for_path(path)
-    text = write_qgc_plan(plan, home) if fmt == "plan" else write_wpl(plan, home)
+    write_text_atomically(path, write_qgc_plan(plan, home) if fmt == "plan" else write_wpl(plan, home))
+
+
+def write_text_atomically(path: str | os.PathLike[str], text: str, *, temp_prefix: str | None = None) -> None:
+    """Temporary file in the same directory, fsync, rename: a reader sees the old or the new file.
+
+    The temporary is ``<temp_prefix>XXXX.tmp`` (default ``.<name>.``), created 0600 by mkstemp
+    (so a stored secret is the owner's only); the autopilot's state files name theirs
+    ``<name>.`` so that its start-up clean-up (state_files.remove_stale_temporaries) finds them.
+    """
     target = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=str(target.parent or Path(".")))
+    prefix = temp_prefix if temp_prefix is not None else f".{target.name}."
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=str(target.parent or Path(".")))
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
             f.write(text)

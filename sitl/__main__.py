@@ -29,8 +29,10 @@ from pathlib import Path
 from autopilot.service.tuning import param_specs
 from mission.bathymetry import BathymetryMap, MapError
 from mission.cli_types import finite as _finite, int_in as _int_in, non_negative as _non_negative, positive as _positive
+from mission.cli_types import plain_help
 from mission.flight_profile import FlightProfile, profile_for
 from mission.maps import load_map
+from mission.signing import PASSPHRASE_PREFIX, SigningKeyError, load_key_file
 from sim_vehicle.__main__ import _dt_usec as _sim_dt_usec  # lauv-sim's own rule for --dt
 from sim_vehicle.dynamics import LauvParams
 from sim_vehicle.world import world_difference_m
@@ -44,6 +46,7 @@ from sitl.mission import (
     flight_start_en_m,
     fly,
     route_array,
+    signing_key_for,
     simulated_world,
     simulator_args,
     temporary_work_dir,
@@ -86,7 +89,7 @@ def _sample_time(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lauv-sitl", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="lauv-sitl", description=plain_help(__doc__))
     p.add_argument("--map", default="toy", metavar="NAME|FILE", help="bathymetry map for both processes (default toy)")
     p.add_argument("--seed", type=_int_in(0, 2**63 - 1), default=0, metavar="N",
                    help="seed of the simulator (noise, world) and of the autopilot's filter (default 0)")
@@ -141,6 +144,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="WARNING", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level of the launcher (default WARNING)")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback Zenoh endpoints")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key for the autopilot and the launcher's ground station (32 raw bytes, "
+                        "64 hex digits or 'passphrase:WORD'; default: a new random passphrase in the logs folder)")
+    g.add_argument("--no-signing", action="store_true", help="no MAVLink signing (the autopilot accepts unsigned frames)")
     # Where the autopilot listens for Zenoh telemetry; the simulator connects there (lauv-monitor too).
     add_zenoh_arguments(p, default_listen=(DEFAULT_ENDPOINT,))
     return p
@@ -207,6 +215,11 @@ def config_from_args(args: argparse.Namespace, bathy: BathymetryMap, *, work_dir
     if start_ll is not None:
         start_en = tuple(float(v) for v in bathy.to_local(*start_ll))
     ap_zenoh, sim_zenoh = zenoh
+    if args.signing_key is not None:
+        try:
+            load_key_file(args.signing_key)
+        except SigningKeyError as exc:
+            raise UsageError(f"--signing-key: {exc}") from None
     config = FlightConfig(
         profile=profile, map_spec=args.map, seed=args.seed, particles=args.particles,
         goal_en_m=goal_en, goal_latlon_deg=goal_ll, goal_depth_m=args.depth, planner=args.planner,
@@ -214,6 +227,7 @@ def config_from_args(args: argparse.Namespace, bathy: BathymetryMap, *, work_dir
         world_error_m=args.world_error_m, world_error_length_m=args.world_error_length_m, world_spec=args.world,
         compass_deviation_deg=args.compass_deviation_deg, speedup=args.speedup, time_limit_s=args.time_limit, work_dir=work_dir, progress=not args.no_progress,
         mission_file=args.mission, extra_sim_args=tuple(sim_zenoh), extra_autopilot_args=tuple(ap_zenoh),
+        signing=not args.no_signing, signing_key_file=args.signing_key,
     )
     start_how = ("--start-lat/--start-lon" if start_ll is not None else "--start-east/--start-north"
                  if start_en is not None else "lauv-sim's default: give --start-east/--start-north")
@@ -338,6 +352,7 @@ def interactive(args: argparse.Namespace, config: FlightConfig, bathy: Bathymetr
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
     # An operator's ground station flies by hand: pace at real time unless told otherwise.
     sim_args = simulator_args(dataclasses.replace(config, speedup=args.speedup or 1.0), bathy)
+    signing = signing_key_for(config)
     sim, sim_ready = start_sim(sim_args, log_path=work / "lauv-sim.log")
     try:
         ap, ready = start_autopilot(
@@ -345,7 +360,8 @@ def interactive(args: argparse.Namespace, config: FlightConfig, bathy: Bathymetr
              *(["--particles", str(args.particles)] if args.particles is not None else []),
              *(["--vehicle-depth", repr(args.depth)] if args.depth is not None else []),
              "--state-dir", str(work / "state"), "--tlog", str(work / "autopilot.tlog"),
-             "--gcs", "udpin://127.0.0.1:0", "--gcs", "udpout://127.0.0.1:14550", *config.extra_autopilot_args],
+             "--gcs", "udpin://127.0.0.1:0", "--gcs", "udpout://127.0.0.1:14550",
+             *(["--signing-key", str(signing[0])] if signing else []), *config.extra_autopilot_args],
             log_path=work / "lauv-autopilot.log",
         )
     except BaseException:
@@ -353,6 +369,11 @@ def interactive(args: argparse.Namespace, config: FlightConfig, bathy: Bathymetr
         raise
     print(f"simulator {sim_ready.url}; autopilot sysid {ready.sysid}, ground-station links {', '.join(ready.gcs_urls)}")
     print(f"e.g. mavproxy.py --master=udpout:127.0.0.1:{ready.udpin_port()}; logs in {work}; Ctrl-C to stop", flush=True)
+    if signing is not None:
+        text = signing[0].read_text(errors="replace").strip() if config.signing_key_file is None else ""
+        how = (f"in MAVProxy: signing key {text.removeprefix(PASSPHRASE_PREFIX)}" if text.startswith(PASSPHRASE_PREFIX)
+               else "ground stations need that key")
+        print(f"MAVLink signing on: key in {signing[0]} ({how}); --no-signing to turn it off", flush=True)
     if "--no-zenoh" not in config.extra_autopilot_args:
         print("telemetry: lauv-monitor --zenoh-connect tcp/127.0.0.1:7447", flush=True)
     try:

@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mission.mission_items import MissionPlan
 from mission.mission_protocol import GcsMissionClient, OperationResult, Step
+from mission.signing import SigningState
 from mission.statustext import StatustextAssembler
 from sim_vehicle import hil_codec
 
@@ -43,12 +44,18 @@ class GcsClient:
         target_system: int = 1,
         target_component: int = 1,
         heartbeat_interval_s: float = 1.0,
+        signing_key: bytes | None = None,
     ) -> None:
         self.address = (host, port)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._parser = hil_codec.new_parser()
+        # MAVLink 2 signing (mission/signing.py): with a key every frame is signed and the
+        # vehicle's frames are checked (unsigned / wrongly signed / replayed ones are dropped).
+        self.signing = SigningState(signing_key)
+        self.signing.attach(self.mav)
+        self.signing.attach(self._parser)
         self.target_system = target_system
         self.target_component = target_component
         self.heartbeat_interval_s = heartbeat_interval_s

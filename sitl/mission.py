@@ -63,6 +63,7 @@ from mission.mission_items import (
     Surface,
     Waypoint,
 )
+from mission.signing import load_key_file, new_passphrase, write_key_file
 from sim_vehicle import __main__ as sim_cli  # lauv-sim's own defaults, parser and world builder
 from sim_vehicle.world import compass_deviation_rad
 from sitl.gcs_client import GcsClient, GcsTimeout
@@ -117,6 +118,10 @@ class FlightConfig:
     extra_autopilot_args: tuple[str, ...] = ()
     progress: bool = True
     mission_file: Path | None = None  # fly this mission (.plan / QGC WPL) instead of a goal
+    # MAVLink signing between the autopilot and this launcher's ground station: on by default,
+    # with a random passphrase key made in work_dir (signing_key_for), or the key in this file.
+    signing: bool = True
+    signing_key_file: Path | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.profile, FlightProfile):
@@ -316,15 +321,34 @@ def simulator_args(config: FlightConfig, bathy: BathymetryMap) -> list[str]:
     return [*args, *config.extra_sim_args]
 
 
-def autopilot_args(config: FlightConfig, sim_url: str, *, tlog_path: Path) -> list[str]:
+def autopilot_args(config: FlightConfig, sim_url: str, *, tlog_path: Path,
+                   signing_key_path: Path | None = None) -> list[str]:
     """lauv-autopilot's command line: the map, never the world; PF_PARTICLES only when asked
     for (the autopilot's default is its map's profile's)."""
     return [
         "--sim", sim_url, "--gcs", "udpin://127.0.0.1:0", "--map", config.map_spec,
         "--seed", str(config.seed), "--state-dir", str(config.work_dir / "state"), "--tlog", str(tlog_path),
         *(["--particles", str(config.particles)] if config.particles is not None else []),
+        *(["--signing-key", str(signing_key_path)] if signing_key_path is not None else []),
         *config.extra_autopilot_args,
     ]
+
+
+SIGNING_KEY_FILE = "signing.key"  # in work_dir, when the launcher makes the key
+
+
+def signing_key_for(config: FlightConfig) -> tuple[Path, bytes] | None:
+    """(key file, key) the autopilot and the launcher's ground station share; None: signing off.
+
+    Without ``signing_key_file`` a new random passphrase is written to ``work_dir`` (mode 0600),
+    so an operator's MAVProxy can join with ``signing key <passphrase>`` (``--interactive``)."""
+    if not config.signing:
+        return None
+    if config.signing_key_file is not None:
+        return config.signing_key_file, load_key_file(config.signing_key_file)
+    path = config.work_dir / SIGNING_KEY_FILE
+    config.work_dir.mkdir(parents=True, exist_ok=True)
+    return path, write_key_file(path, passphrase=new_passphrase())
 
 
 def simulated_world(sim_args: list[str] | tuple[str, ...], bathy: BathymetryMap) -> BathymetryMap | None:
@@ -360,11 +384,14 @@ def fly(config: FlightConfig, bathy: BathymetryMap) -> FlightLog:
         sim, sim_ready = start_sim(flight.sim_args, log_path=flight.sim_log, ready_timeout_s=config.ready_timeout_s)
         children.append(sim)
         log.info("simulator ready at %s", sim_ready.url)
-        ap, ap_ready = start_autopilot(autopilot_args(config, sim_ready.url, tlog_path=flight.tlog_path),
+        signing = signing_key_for(config)
+        ap, ap_ready = start_autopilot(autopilot_args(config, sim_ready.url, tlog_path=flight.tlog_path,
+                                                      signing_key_path=signing[0] if signing else None),
                                        log_path=flight.autopilot_log, ready_timeout_s=config.ready_timeout_s)
         children.append(ap)
         log.info("autopilot ready: %s", ", ".join(ap_ready.gcs_urls))
-        with GcsClient(ap_ready.udpin_port(), target_system=ap_ready.sysid) as gcs:
+        with GcsClient(ap_ready.udpin_port(), target_system=ap_ready.sysid,
+                       signing_key=signing[1] if signing else None) as gcs:
             try:
                 if plan is not None:
                     flight.mission_file = config.mission_file

@@ -24,7 +24,8 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 SIM_READY_RE = re.compile(r"^LAUV-SIM READY (?P<url>udp://\S+) sysid=(?P<sysid>\d+) map=(?P<map>\S+)")
-AUTOPILOT_READY_RE = re.compile(r"^LAUV-AUTOPILOT READY gcs=(?P<gcs>\S+) sim=(?P<sim>\S+) sysid=(?P<sysid>\d+)")
+AUTOPILOT_READY_RE = re.compile(r"^LAUV-AUTOPILOT READY gcs=(?P<gcs>\S+) sim=(?P<sim>\S+) sysid=(?P<sysid>\d+)"
+                                r"(?: secure=(?P<secure>\S+))?")
 
 
 class ChildError(RuntimeError):
@@ -45,12 +46,19 @@ class AutopilotReady:
     gcs_urls: tuple[str, ...]
     sim_url: str
     sysid: int
+    secure_urls: tuple[str, ...] = ()  # --secure-gcs links (SETUP_SIGNING accepted there)
 
     def udpin_port(self) -> int:
         for url in self.gcs_urls:
             if url.startswith("udpin://"):
                 return int(url.rsplit(":", 1)[1])
         raise ChildError(f"the autopilot has no udpin link: {self.gcs_urls}")
+
+    def secure_udpin_port(self) -> int:
+        for url in self.secure_urls:
+            if url.startswith("udpin://"):
+                return int(url.rsplit(":", 1)[1])
+        raise ChildError(f"the autopilot has no secure udpin link: {self.secure_urls}")
 
 
 def _host_port(url: str) -> tuple[str, int]:
@@ -185,4 +193,5 @@ def start_autopilot(
     except BaseException:
         child.stop()
         raise
-    return child, AutopilotReady(gcs_urls=tuple(m["gcs"].split(",")), sim_url=m["sim"], sysid=int(m["sysid"]))
+    return child, AutopilotReady(gcs_urls=tuple(m["gcs"].split(",")), sim_url=m["sim"], sysid=int(m["sysid"]),
+                                 secure_urls=tuple(m["secure"].split(",")) if m["secure"] else ())

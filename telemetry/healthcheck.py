@@ -18,6 +18,7 @@ import json
 import sys
 from collections.abc import Sequence
 
+from mission.cli_types import plain_help
 from telemetry.keys import SIM_STATUS, STATUS
 from telemetry.options import (
     DEFAULT_ENDPOINT,
@@ -30,7 +31,7 @@ from telemetry.options import (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m telemetry.healthcheck", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m telemetry.healthcheck", description=plain_help(__doc__))
     p.add_argument("--role", choices=["autopilot", "sim", "any"], default="any",
                    help="which process must be alive (default any)")
     p.add_argument("--sysid", default="*", help="MAVLink system id, or * for any (default *)")

@@ -4,10 +4,12 @@ Subscribes to ``lauv/**`` and to the liveliness tokens ``lauv/*/alive/*`` and sh
 id: the estimate and, when a simulator publishes it, the truth and their distance (the truth
 interpolated at the estimate's time), the filter's accuracy (2-sigma spread, ESS, localised),
 mission progress, setpoint, health and failsafes, the sonar, message rates and the age of the
-last update. ``--plot FILE.png`` also writes a map snapshot (particles, route, trajectories).
+last update. ``--plot FILE.png`` also writes a map snapshot: the depth shading of ``--map``
+(drawn once), the active route and goal, particles, the true and estimated tracks and the
+estimate with its 2-sigma ellipse.
 
     lauv-monitor                                   # client of tcp/127.0.0.1:7447 (the autopilot)
-    lauv-monitor --zenoh-connect tcp/127.0.0.1:7447 --plot out/monitor.png
+    lauv-monitor --zenoh-connect tcp/127.0.0.1:7447 --plot out/monitor.png --map toy
     lauv-monitor --once --duration 3 --json        # one snapshot for scripts (also queries status/plan)
 
 :class:`MonitorState` is the pure part (payloads in, snapshot/text out); :func:`run` is the
@@ -32,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from mission.cli_types import plain_help
 from telemetry.keys import HEALTH, MISSION, NAV, PARTICLES, PLAN, ROUTE, SETPOINT, SONAR, TRUTH, split_key
 from telemetry.options import (
     DEFAULT_ENDPOINT,
@@ -307,51 +310,179 @@ def _latlon(lat: float, lon: float) -> str:
     return f"{abs(lat):.6f} {'N' if lat >= 0 else 'S'} {abs(lon):.6f} {'E' if lon >= 0 else 'W'}"
 
 
-def plot_snapshot(state: MonitorState, path: Path) -> None:
-    """Map snapshot: particles (size by weight), route, estimated and true tracks, per vehicle."""
-    import matplotlib
+DEPTH_LABEL = "seafloor depth (m)"
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 6), dpi=100)
-    try:
+def _covariance_ellipse(east: float, north: float, cov_ee: float, cov_en: float, cov_nn: float, *, sigmas: float = 2.0):
+    """(centre, width, height, angle_deg) of the ``sigmas``-sigma ellipse of a horizontal
+    covariance (east/north, m^2); None when it is unknown (NaN) or not a covariance."""
+    cov = np.array([[cov_ee, cov_en], [cov_en, cov_nn]], dtype=float)
+    if not np.all(np.isfinite(cov)):
+        return None
+    values, vectors = np.linalg.eigh(cov)
+    if values[0] < 0:
+        return None
+    major = vectors[:, 1]
+    angle = math.degrees(math.atan2(major[1], major[0]))
+    return (east, north), 2 * sigmas * math.sqrt(values[1]), 2 * sigmas * math.sqrt(values[0]), angle
+
+
+class SnapshotPlot:
+    """The ``--plot`` figure. The map's depth shading and its colorbar are drawn once, at
+    construction; :meth:`update` redraws only the vehicles (particles sized by weight, the active
+    route and its goal, the true and estimated tracks, the estimate with its 2-sigma ellipse).
+
+    ``bathy``: the map the autopilot flies (``--map``), None for no shading. No pyplot: the
+    figure belongs to this object, not to a global state."""
+
+    def __init__(self, bathy=None) -> None:
+        from matplotlib.figure import Figure
+
+        self.bathy = bathy
+        self.fig = Figure(figsize=(8, 6), dpi=100, layout="constrained")
+        self.ax = self.fig.add_subplot()
+        self.map_image = None
+        self._dynamic: list[Any] = []
+        ax = self.ax
+        if bathy is not None:
+            e0, e1, n0, n1 = bathy.extent_m
+            half = bathy.cell_m / 2
+            self._extent = (e0 - half, e1 + half, n0 - half, n1 + half)
+            self.map_image = ax.imshow(bathy.depth_m, origin="lower", extent=self._extent, cmap="Blues",
+                                       alpha=0.8, interpolation="nearest", zorder=0)
+            self.fig.colorbar(self.map_image, ax=ax, label=DEPTH_LABEL)
+        else:
+            self._extent = None
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+        ax.set_aspect("equal", adjustable="box")  # the limits _zoom sets are kept
+        ax.grid(True, alpha=0.3)
+
+    def _draw(self, artist: Any) -> Any:
+        self._dynamic.append(artist)
+        return artist
+
+    def update(self, state: MonitorState, *, wall_time: float | None = None) -> None:
+        """Redraw the vehicles of ``state`` over the map (what the next :meth:`save` writes)."""
+        from matplotlib.patches import Ellipse
+
+        ax = self.ax
+        for artist in self._dynamic:
+            artist.remove()
+        self._dynamic.clear()
+        points: list[np.ndarray] = []
+        planners: list[str] = []
+        many = len(state.vehicles) > 1
+        latest_s = None
         for sid, v in sorted(state.vehicles.items()):
+            who = f"LAUV {sid}: " if many else ""
             cloud = v.latest.get(PARTICLES)
             if isinstance(cloud, ParticleCloudV1) and len(cloud.records):
                 w = cloud.weight.astype(float)
                 size = np.clip(3 + 12 * w / max(float(w.mean()), 1e-12), 3, 60)  # uniform weights: 15
-                ax.scatter(cloud.east_m, cloud.north_m, s=size, alpha=0.4, color="tab:orange",
-                           label=f"{sid}: particles", linewidths=0)
+                self._draw(ax.scatter(cloud.east_m, cloud.north_m, s=size, alpha=0.4, color="tab:orange",
+                                      label=f"{who}particles (size: weight)", linewidths=0, zorder=2))
+                points.append(np.column_stack([cloud.east_m, cloud.north_m]).astype(float))
             route = v.latest.get(ROUTE)
             if isinstance(route, RouteV1) and route.waypoints_en_m:
-                wp = np.asarray(route.waypoints_en_m)
-                ax.plot(wp[:, 0], wp[:, 1], "k--o", ms=3, lw=1, label=f"{sid}: route ({route.planner})")
+                wp = np.asarray(route.waypoints_en_m, dtype=float).reshape(-1, 2)
+                self._draw(ax.plot(wp[:, 0], wp[:, 1], "k--o", ms=3, lw=1, zorder=3,
+                                   label=f"{who}route #{route.route_id} ({route.planner} planner)")[0])
+                points.append(wp)
+                planners.append(route.planner)
+            goal = _goal_of(v)
+            if goal is not None:
+                self._draw(ax.plot(*goal, "*", color="gold", mec="k", ms=14, zorder=5, label=f"{who}goal")[0])
+                points.append(np.array([goal]))
             if v.truth_track:
-                tr = np.asarray(v.truth_track)
-                ax.plot(tr[:, 1], tr[:, 2], color="tab:green", lw=1.5, label=f"{sid}: truth")
+                tr = np.asarray(v.truth_track, dtype=float)
+                self._draw(ax.plot(tr[:, 1], tr[:, 2], color="tab:green", lw=1.5, zorder=3,
+                                   label=f"{who}true track (simulator)")[0])
+                points.append(tr[:, 1:])
             if v.nav_track:
-                nv = np.asarray(v.nav_track)
-                ax.plot(nv[:, 1], nv[:, 2], color="tab:blue", lw=1, label=f"{sid}: estimate")
-                ax.plot(nv[-1, 1], nv[-1, 2], "o", color="tab:blue")
-        ax.set_xlabel("east (m)")
-        ax.set_ylabel("north (m)")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="best", fontsize=8)
-        ax.set_title(time.strftime("lauv-monitor %Y-%m-%d %H:%M:%S"))
+                nv = np.asarray(v.nav_track, dtype=float)
+                self._draw(ax.plot(nv[:, 1], nv[:, 2], color="tab:blue", lw=1, zorder=4,
+                                   label=f"{who}estimated track")[0])
+                points.append(nv[:, 1:])
+            nav = v.latest.get(NAV)
+            if isinstance(nav, NavEstimateV1):
+                latest_s = nav.time_s if latest_s is None else max(latest_s, nav.time_s)
+                self._draw(ax.plot(nav.east_m, nav.north_m, "o", color="tab:blue", mec="k", zorder=6,
+                                   label=f"{who}estimate now")[0])
+                points.append(np.array([[nav.east_m, nav.north_m]]))
+                ellipse = _covariance_ellipse(nav.east_m, nav.north_m, nav.cov_ee_m2, nav.cov_en_m2, nav.cov_nn_m2)
+                if ellipse is not None:
+                    centre, width, height, angle = ellipse
+                    self._draw(ax.add_patch(Ellipse(centre, width, height, angle=angle, fill=False, color="tab:blue",
+                                                    lw=1.5, zorder=6, label=f"{who}estimate 2-sigma ellipse")))
+                    r = max(width, height) / 2
+                    points.append(np.array([[nav.east_m - r, nav.north_m - r], [nav.east_m + r, nav.north_m + r]]))
+        self._zoom(points)
+        handles, labels = ax.get_legend_handles_labels()
+        legend = ax.get_legend()
+        if legend is not None:
+            legend.remove()
+        if handles:
+            ax.legend(handles, labels, loc="best", fontsize=8)
+        where = f"map {self.bathy.name}" if self.bathy is not None else "no map (give --map for the depth shading)"
+        route_text = f", {' / '.join(dict.fromkeys(planners))} route" if planners else ", no route yet"
+        clock = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(wall_time))
+        vehicle_time = f", vehicle time {latest_s:.1f} s" if latest_s is not None else ""
+        ax.set_title(f"lauv-monitor snapshot: {where}{route_text}\n{clock}{vehicle_time}", fontsize=10)
+
+    def _zoom(self, points: list[np.ndarray]) -> None:
+        """Frame what was drawn (with a margin), inside the map; the whole map when nothing was."""
+        ax = self.ax
+        pts = np.vstack(points) if points else np.zeros((0, 2))
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if not len(pts):
+            if self._extent is not None:
+                ax.set_xlim(self._extent[0], self._extent[1])
+                ax.set_ylim(self._extent[2], self._extent[3])
+            return
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        floor = 10.0 * self.bathy.cell_m if self.bathy is not None else 10.0
+        pad = 0.15 * max(float(np.max(hi - lo)), floor)
+        x0, x1, y0, y1 = lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad
+        if self._extent is not None:
+            e0, e1, n0, n1 = self._extent
+            x0, x1 = max(e0, x0), min(e1, x1)
+            y0, y1 = max(n0, y0), min(n1, y1)
+            if x0 >= x1 or y0 >= y1:  # everything off the map: frame it anyway
+                x0, x1, y0, y1 = lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
+
+    def save(self, path: Path) -> None:
+        """Write the figure to ``path`` atomically (a viewer never sees a half-written file)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.png")
-        fig.savefig(tmp)
-        os.replace(tmp, path)  # a viewer never sees a half-written file
-    finally:
-        plt.close(fig)
+        self.fig.savefig(tmp)
+        os.replace(tmp, path)
+
+
+def _goal_of(v: Vehicle) -> tuple[float, float] | None:
+    """The goal being flown: the mission state's, else the route's."""
+    mission, route = v.latest.get(MISSION), v.latest.get(ROUTE)
+    if isinstance(mission, MissionStateV1) and mission.goal_east_m is not None and mission.goal_north_m is not None:
+        goal = (float(mission.goal_east_m), float(mission.goal_north_m))
+    elif isinstance(route, RouteV1) and route.waypoints_en_m:
+        goal = (float(route.goal_east_m), float(route.goal_north_m))
+    else:
+        return None
+    return goal if all(math.isfinite(g) for g in goal) else None
+
+
+def plot_snapshot(state: MonitorState, path: Path, bathy=None) -> None:
+    """One map snapshot of ``state`` to ``path`` (:class:`SnapshotPlot`, drawn and saved once)."""
+    plot = SnapshotPlot(bathy)
+    plot.update(state)
+    plot.save(path)
 
 
 # --- the Zenoh shell ----------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lauv-monitor", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="lauv-monitor", description=plain_help(__doc__))
     p.add_argument("--zenoh", dest="zenoh_connect", action="append", metavar="ENDPOINT",
                    help="same as --zenoh-connect")
     add_zenoh_arguments(p, default_connect=(DEFAULT_ENDPOINT,), default_mode="client")
@@ -363,6 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(status 1 if nothing arrived); also queries lauv/*/status, lauv/*/plan, lauv/*/sim/status")
     p.add_argument("--json", action="store_true", help="print snapshots as JSON (one object per line)")
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="also write a map snapshot to FILE.png")
+    p.add_argument("--map", metavar="NAME|FILE",
+                   help="the map the vehicle flies (the autopilot's --map), drawn under the --plot snapshot "
+                        "as depth shading (default: none)")
     p.add_argument("--plot-every", type=float, default=5.0, metavar="S", help="map snapshot period (default 5 s)")
     p.add_argument("--log-level", default="WARNING", type=str.upper,
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="stderr log level (default WARNING)")
@@ -388,7 +522,8 @@ def _query(session: Any, selector: str, timeout_s: float) -> list[dict[str, Any]
     return out
 
 
-def run(args: argparse.Namespace, options: Any) -> int:
+def run(args: argparse.Namespace, options: Any, bathy: Any = None) -> int:
+    """The Zenoh loop; ``bathy``: the map under the --plot snapshot (None: none)."""
     import zenoh
 
     conf = build_config(options)
@@ -399,6 +534,7 @@ def run(args: argparse.Namespace, options: Any) -> int:
               "is the autopilot (or a router) listening there?", file=sys.stderr)
         return 1
     state = MonitorState()
+    plot = SnapshotPlot(bathy) if args.plot is not None else None  # the map drawn once, here
     duration = args.duration if args.duration is not None else (3.0 if args.once else None)
     tty = sys.stdout.isatty() and not args.json and not args.once
     try:
@@ -434,14 +570,16 @@ def run(args: argparse.Namespace, options: Any) -> int:
             if now >= next_render:
                 _emit(state, now, args.json, tty)
                 next_render = now + args.refresh
-            if args.plot is not None and now >= next_plot:
-                plot_snapshot(state, args.plot)
+            if plot is not None and now >= next_plot:
+                plot.update(state)
+                plot.save(args.plot)
                 next_plot = now + args.plot_every
             if handled == 0:
                 time.sleep(0.02)
         now = time.monotonic()
-        if args.plot is not None:
-            plot_snapshot(state, args.plot)
+        if plot is not None:
+            plot.update(state)
+            plot.save(args.plot)
         if args.once:
             snap = {"vehicles": state.snapshot(now), "duration_s": now - start,
                     "status": _query(session, "lauv/*/status", 2.0),
@@ -478,8 +616,20 @@ def cli(argv: Sequence[str] | None = None) -> None:
         build_config(options)  # a bad endpoint or config file: one clear error now
     except TelemetryConfigError as exc:
         parser.error(str(exc))
+    bathy = None
+    if args.plot is not None and args.map is not None:
+        from mission.bathymetry import MapError
+        from mission.maps import load_map
+
+        try:
+            bathy = load_map(args.map)
+        except (MapError, OSError) as exc:
+            parser.error(f"--map: {exc}")
+    elif args.plot is not None:
+        print("lauv-monitor: no --map: the --plot snapshot has no depth shading (give the autopilot's --map)",
+              file=sys.stderr)
     try:
-        status = run(args, options)
+        status = run(args, options, bathy)
     except KeyboardInterrupt:
         status = 0
     sys.exit(status)

@@ -173,11 +173,18 @@ def test_commands_are_real_console_scripts_with_options_they_have(service):
 
 
 @pytest.mark.parametrize("service, parse", [("sim", "sim_vehicle.__main__"), ("autopilot", "autopilot.__main__")])
-def test_commands_parse_with_the_programs_own_parsers(service, parse):
+def test_commands_parse_with_the_programs_own_parsers(service, parse, tmp_path):
     import importlib
+
+    from mission.signing import write_key_file
 
     module = importlib.import_module(parse)
     argv = command(service)[1:]
+    if "--signing-key" in argv:  # the compose secret's path exists only in the container
+        i = argv.index("--signing-key") + 1
+        assert argv[i] == "/run/secrets/mavlink_signing_key"
+        write_key_file(tmp_path / "key", passphrase="compose-test")
+        argv = [*argv[:i], str(tmp_path / "key"), *argv[i + 1:]]
     own, zen = split_zenoh(argv)
     module.parse_config(argv if wired(command(service)[0]) else own)  # exits 2 on a value it refuses
     # The Zenoh part, by the telemetry package's own rules (endpoints checked, --allow-remote honoured).

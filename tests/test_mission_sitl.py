@@ -9,6 +9,7 @@ reach its waypoints runs at the toy map's dt 0.02 s; the others at the simulator
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import os
 import re
@@ -56,8 +57,9 @@ class Vehicle:
     """lauv-sim and lauv-autopilot on one state directory; the autopilot can be killed and restarted
     (the simulator resets itself when the autopilot's frame counter starts again)."""
 
-    def __init__(self, work: Path, dt: float) -> None:
+    def __init__(self, work: Path, dt: float, extra_args: tuple[str, ...] = ()) -> None:
         self.work = work
+        self.extra_args = tuple(extra_args)  # more lauv-autopilot options (e.g. --signing-key)
         self.state_dir = work / "state"
         self.children: list[ChildProcess] = []
         self.sim, self.sim_ready = start_sim(["--seed", "2", "--dt", f"{dt:g}"], log_path=work / "sim.log",
@@ -71,7 +73,7 @@ class Vehicle:
         n = len(self.children)
         self.ap, ready = start_autopilot(
             ["--sim", self.sim_ready.url, "--gcs", "udpin://127.0.0.1:0", "--state-dir", str(self.state_dir),
-             "--tlog", str(self.work / f"autopilot-{n}.tlog"), "--seed", "2"],
+             "--tlog", str(self.work / f"autopilot-{n}.tlog"), "--seed", "2", *self.extra_args],
             log_path=self.work / f"autopilot-{n}.log", ready_timeout_s=60)
         self.children.append(self.ap)
         self.port = ready.udpin_port()
@@ -90,8 +92,8 @@ class Vehicle:
 def vehicles(tmp_path):
     started: list[Vehicle] = []
 
-    def start(dt: float = 0.1) -> Vehicle:
-        v = Vehicle(tmp_path / f"v{len(started)}", dt)
+    def start(dt: float = 0.1, extra_args: tuple[str, ...] = ()) -> Vehicle:
+        v = Vehicle(tmp_path / f"v{len(started)}", dt, extra_args)
         started.append(v)
         return v
 
@@ -198,7 +200,10 @@ def test_mavsdk_mission_raw_upload_download_start(vehicles):
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.mission_raw import MissionItem, MissionRawAsync
-    from mavsdk.plugins.mission_raw import MissionRawResult
+    from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+    from mavsdk.plugins.mavlink_direct import MavlinkMessage
+    from mavsdk.plugins.mission_raw import MissionRawError, MissionRawResult
 
     v = vehicles(dt=0.1)
     plan = read_mission_file(EXAMPLE_PLAN).plan
@@ -244,24 +249,39 @@ def test_mavsdk_mission_raw_upload_download_start(vehicles):
                 except Exception:  # refused while the surface fix settles (TEMPORARILY_REJECTED)
                     assert time.monotonic() < deadline
                     await asyncio.sleep(0.3)
-            # start_mission: DO_SET_MODE with PX4's main mode 4 (AUTO) / sub mode 4 (MISSION).
-            started = await mission.start_mission()
+            # MAVSDK's start_mission cannot command an ArduSub vehicle ("Cannot translate flight
+            # mode to ArduPilot mode, for MAV_TYPE: 12", as with a real ArduSub): it fails, and the
+            # mission is started as ArduSub's users start it, with MISSION_START (here through
+            # MAVSDK's own MAVLink-direct plugin).
+            try:
+                await mission.start_mission()
+            except MissionRawError:
+                pass  # MAVSDK 4.1 refuses for MAV_TYPE_SUBMARINE; the mode is set below
+            direct = MavlinkDirectAsync(system)
+            fields = {"target_system": 1, "target_component": 1, "command": mavlink.MAV_CMD_MISSION_START,
+                      "confirmation": 0, **{f"param{i}": 0 for i in range(1, 8)}}
+            await direct.send_message(MavlinkMessage(message_name="COMMAND_LONG", system_id=255, component_id=190,
+                                                     target_system_id=1, target_component_id=1,
+                                                     fields_json=json.dumps(fields)))
+            telemetry = TelemetryAsync(system)
+            modes = set()
             deadline = time.monotonic() + 30.0
             while COMPLETE not in seen["states"] and time.monotonic() < deadline:
+                modes.add(await telemetry.flight_mode())  # MAVSDK names ArduSub's AUTO as MISSION
                 await asyncio.sleep(0.2)
-            return downloaded, started
+            return downloaded, modes
 
     try:
-        downloaded, started = asyncio.run(asyncio.wait_for(session(), 90.0))
+        downloaded, modes = asyncio.run(asyncio.wait_for(session(), 90.0))
     finally:
         stop.set()
         thread.join(5)
         watcher.close()
     assert same_items(downloaded, items)
     assert [i.current for i in downloaded] == [1, 0, 0, 0, 0]
-    assert started == MissionRawResult.SUCCESS
     assert 1 in seen["current"]  # set_current_mission_item was answered with MISSION_CURRENT
-    assert AUTO in seen["modes"] and 4 not in seen["modes"]  # PX4 AUTO/MISSION is our AUTO, not GUIDED
+    assert AUTO in seen["modes"] and 4 not in seen["modes"]  # the mission ran in AUTO, not GUIDED
+    assert FlightMode.MISSION in modes, modes
     assert ACTIVE in seen["states"] and COMPLETE in seen["states"]
     assert sorted(set(seen["reached"])) == [0, 1, 2, 3, 4]
 
@@ -299,6 +319,38 @@ def test_mavproxy_wp_load_and_list(vehicles, tmp_path):
 
 
 # --- (4) kill -9 and restart: the same mission ----------------------------------------------------------
+def test_mavproxy_scripted_mode_arm_and_wp_load(vehicles, tmp_path):
+    """One scripted MAVProxy run sets GUIDED by name, arms and loads a mission. ``--cmd`` runs
+    before the first HEARTBEAT tells MAVProxy the vehicle type (so before it knows ArduSub's mode
+    names), hence the mode and arm commands go through ``repeat``, which fires after the link is up
+    (both are idempotent on the vehicle; the form docs/missions.md gives)."""
+    mavproxy = Path(sys.executable).parent / "mavproxy.py"
+    if not mavproxy.exists():
+        pytest.skip("MAVProxy is not installed in this environment")
+    v = vehicles(dt=0.1)
+    wpl = tmp_path / "m.waypoints"
+    shutil.copy(EXAMPLE_WPL, wpl)
+    cmd = [sys.executable, str(mavproxy), f"--master=udpout:127.0.0.1:{v.port}", "--target-system=1",
+           "--target-component=1", "--non-interactive", "--no-state",
+           f"--cmd=wp load {wpl};repeat add 2 mode GUIDED;repeat add 3 arm throttle;set requireexit True;"
+           "repeat add 28 exit"]
+    r = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=90, cwd=str(tmp_path),
+                       start_new_session=True)
+    out = r.stdout
+    assert "Got MISSION_ACK: TYPE_MISSION: ACCEPTED" in out, out[-3000:]
+    assert "Unknown mode" not in out and "No mode mapping" not in out, out[-3000:]
+    # The vehicle is armed in GUIDED (named by MAVProxy's ArduSub table) and holds the mission.
+    gcs = GcsClient(v.port)
+    try:
+        hb = gcs.wait_heartbeat(5.0)
+        assert hb.custom_mode == 4 and hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED, (hb, out[-2000:])
+        gcs.send(mavlink.MAVLink_mission_request_list_message(1, 1, 0))
+        assert gcs.wait_for("MISSION_COUNT", 3.0).count == 6
+    finally:
+        gcs.close()
+    assert "GUIDED" in out  # MAVProxy names the mode it sees
+
+
 def test_mission_survives_kill_and_restart(vehicles, tmp_path):
     v = vehicles(dt=0.1)
     up = lauv_mission(v.port, "upload", EXAMPLE_PLAN)

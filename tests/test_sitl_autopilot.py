@@ -21,6 +21,9 @@ from sitl.gcs_client import GcsClient, GcsTimeout
 from sitl.processes import start_autopilot, start_sim
 
 MANUAL, GUIDED, AUTO, SURFACE = 19, 4, 3, 9
+# ArduSub's base_mode in every mode: custom mode, stabilize and manual input (stick mixing) always.
+ARDUSUB_BASE = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+                | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
 
 
 @pytest.fixture(scope="module")
@@ -57,9 +60,8 @@ def test_heartbeat_identity(sitl):
     hb = gcs.wait_heartbeat(5.0)
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     assert hb.type == mavlink.MAV_TYPE_SUBMARINE
-    assert hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
-    assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA  # ArduSub's, so GCSs name the modes
+    assert hb.base_mode == ARDUSUB_BASE  # disarmed MANUAL, as GCS_MAVLINK_Sub::base_mode builds it
     assert hb.custom_mode == MANUAL  # boots in MANUAL, as ArduSub
     assert hb.system_status == mavlink.MAV_STATE_STANDBY
     # About 1 Hz (wall clock): three heartbeats take two to four seconds.
@@ -204,7 +206,11 @@ def test_modes_are_acked_and_reported(sitl):
     for mode in (AUTO, SURFACE, GUIDED, MANUAL):
         ack = gcs.set_mode(mode)
         assert ack.result == mavlink.MAV_RESULT_ACCEPTED, mode
-        gcs.wait_heartbeat(3.0, predicate=lambda m, mode=mode: m.custom_mode == mode)
+        hb = gcs.wait_heartbeat(3.0, predicate=lambda m, mode=mode: m.custom_mode == mode)
+        # ArduSub's identity and base_mode in each mode (GUIDED_ENABLED in AUTO and GUIDED only).
+        assert (hb.autopilot, hb.type) == (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_TYPE_SUBMARINE)
+        guided = mavlink.MAV_MODE_FLAG_GUIDED_ENABLED if mode in (AUTO, GUIDED) else 0
+        assert hb.base_mode == ARDUSUB_BASE | guided, (mode, hb.base_mode)
     # Unknown custom mode, missing CUSTOM_MODE_ENABLED flag, NaN: DENIED, mode unchanged.
     assert gcs.set_mode(42).result == mavlink.MAV_RESULT_DENIED
     assert gcs.command_long(mavlink.MAV_CMD_DO_SET_MODE, 0, GUIDED).result == mavlink.MAV_RESULT_DENIED
@@ -239,6 +245,7 @@ def test_arm_then_guided_goals(sitl):
     gcs.wait_heartbeat(3.0, predicate=lambda m: m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
     hb = gcs.wait_heartbeat(3.0)
     assert hb.system_status == mavlink.MAV_STATE_ACTIVE
+    assert hb.base_mode == ARDUSUB_BASE | mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # armed in MANUAL
     assert gcs.wait_for("HOME_POSITION", 7.0).latitude != 0
     # A goal while not in GUIDED is ignored with a STATUSTEXT.
     gcs.goal_local_ned(25.0, 60.0)
@@ -318,6 +325,9 @@ def test_bad_input_does_not_stop_the_vehicle(sitl):
     for datagram in burst:
         gcs.send_raw(datagram)
     assert time.monotonic() - t0 < 5.0
+    # The burst came from this station's own port and spent its frame budget (500 frames/s, burst
+    # 200, bad frames included): a request sent while the autopilot still drains it is dropped.
+    gcs.poll(1.0)
     gcs.send_heartbeats = True
     # Still alive: heartbeats, answers, the mode untouched by messages for system 42 / component 77,
     # and simulation time still advancing (the GUIDED goal of the previous test is being flown).

@@ -10,6 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl.gcs_client import GcsClient
+from sitl.mission import arm_when_ready
 from sitl.processes import start_autopilot, start_sim
 
 GUIDED, SURFACE = 4, 9
@@ -25,11 +26,10 @@ def work(tmp_path):
 
 
 def _arm(gcs: GcsClient, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while (ack := gcs.arm()).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED:
-        assert time.monotonic() < deadline, gcs.texts[-3:]
-        gcs.poll(0.1)
-    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    # Paced by SYS_STATUS's PREARM_CHECK bit (lauv-sitl's own helper): a 10 Hz retry loop used up
+    # the autopilot's STATUSTEXT budget (5/s, burst 20) on a loaded machine, and the "Goal
+    # accepted" a test waits for next was dropped.
+    arm_when_ready(gcs, timeout_s)
 
 
 def test_gcs_loss_then_simulator_loss_and_recovery(work):

@@ -43,6 +43,13 @@ class ServiceConfig:
     keepalive_s: float = 0.1  # resend period while holding or while the simulator is lost
     max_gcs_peers_per_link: int = 8
     gcs_peer_expiry_s: float = 30.0
+    # MAVLink 2 signing (autopilot/service/vehicle_signing.py). The key never appears in a repr.
+    signing_key: bytes | None = field(default=None, repr=False)
+    signing_key_source: str | None = None  # the file it came from, for the log
+    require_signing: bool = False
+    # GCS links on which SETUP_SIGNING is accepted and unsigned frames too (ArduPilot's channel 0,
+    # USB): loopback only, whatever --allow-remote says.
+    secure_gcs: tuple[LinkUrl, ...] = ()
 
     def __post_init__(self) -> None:
         if self.sim.scheme != "udp":
@@ -53,6 +60,14 @@ class ServiceConfig:
         for url in (self.sim, *self.gcs):
             if not self.allow_remote and not url.is_loopback:
                 raise LinkUrlError(f"{url}: not a loopback address (use --allow-remote to permit it)")
+        for url in self.secure_gcs:
+            if url.scheme not in ("udpin", "udpout"):
+                raise LinkUrlError(f"--secure-gcs must be udpin:// or udpout://, got {url}")
+            if not url.is_loopback:
+                raise LinkUrlError(f"--secure-gcs {url}: a secure link must be loopback (it accepts unsigned "
+                                   "frames and SETUP_SIGNING)")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError("a signing key is 32 bytes")
         if not 1 <= self.sysid <= 255:
             raise ValueError(f"sysid must be in 1..255, got {self.sysid}")
         if self.gcs_failsafe is not None and self.gcs_failsafe not in GCS_FAILSAFE_ACTIONS:

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 from collections.abc import Callable
 
 from mission.link_url import LinkUrl, LinkUrlError, is_loopback_host, parse_link_url
+from mission.ratelimit import RateLimitedLog
 
 __all__ = ["Address", "DatagramEndpoint", "LinkUrl", "LinkUrlError", "is_loopback_host", "parse_link_url"]
 
@@ -26,17 +28,45 @@ log = logging.getLogger(__name__)
 Address = tuple  # (host, port) as asyncio reports it
 
 
-class DatagramEndpoint(asyncio.DatagramProtocol):
-    """An asyncio UDP endpoint that hands every datagram to a callback and never raises."""
+# asyncio's own datagram transport reads ONE datagram per readiness event, i.e. per loop
+# iteration; under lockstep every iteration also handles a simulator frame, so a flooded
+# ground-station socket was drained at the frame rate (~300 datagrams/s on a loaded 2-core
+# machine) and the kernel dropped the rest, an honest station's heartbeats with them (a false
+# "GCS lost", found by tests/test_sitl_fuzz.py). This endpoint reads up to this many per event.
+MAX_DATAGRAMS_PER_WAKEUP = 16  # x ~0.3 ms: an iteration stays a few ms even when flooded
+MAX_DATAGRAM_BYTES = 65535
+# Room for bursts (a few 64 KB datagrams fill the default ~208 KB): the kernel caps it at
+# net.core.rmem_max; bounded memory either way.
+RECEIVE_BUFFER_BYTES = 1 << 20
 
-    def __init__(self, name: str, on_datagram: Callable[[bytes, Address], None]) -> None:
+
+class DatagramEndpoint:
+    """A non-blocking UDP socket on the event loop: every datagram goes to a callback (up to
+    MAX_DATAGRAMS_PER_WAKEUP per readiness event), nothing here raises."""
+
+    def __init__(self, name: str, on_datagram: Callable[[bytes, Address], None], sock: socket.socket,
+                 loop: asyncio.AbstractEventLoop) -> None:
         self.name = name
         self._on_datagram = on_datagram
-        self.transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = sock
+        self._loop = loop
         self.errors = 0
+        self.dropped_sends = 0  # the socket's send buffer was full (UDP: lost like on the wire)
+        self._ratelog = RateLimitedLog(log)
+        loop.add_reader(sock.fileno(), self._read_ready)
 
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = transport  # type: ignore[assignment]
+    def _read_ready(self) -> None:
+        for _ in range(MAX_DATAGRAMS_PER_WAKEUP):
+            if self._sock is None:
+                return
+            try:
+                data, addr = self._sock.recvfrom(MAX_DATAGRAM_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. ICMP port unreachable reported on the next receive
+                self.error_received(exc)
+                return
+            self.datagram_received(data, addr)
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
         try:
@@ -51,27 +81,45 @@ class DatagramEndpoint(asyncio.DatagramProtocol):
         log.debug("%s: socket error %s", self.name, exc)
 
     def send(self, data: bytes, addr: Address) -> None:
-        if self.transport is not None and not self.transport.is_closing():
-            self.transport.sendto(data, addr)
+        if self._sock is None:
+            return
+        try:
+            self._sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            self.dropped_sends += 1
+            self._ratelog(logging.WARNING, f"send-full:{self.name}", "%s: send buffer full, datagram to %s dropped "
+                          "(%d so far)", self.name, addr, self.dropped_sends)
+        except OSError as exc:
+            self.error_received(exc)
 
     @property
     def local_port(self) -> int:
-        assert self.transport is not None
-        return int(self.transport.get_extra_info("sockname")[1])
+        assert self._sock is not None
+        return int(self._sock.getsockname()[1])
 
     def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
+        if self._sock is not None:
+            self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
 
 
 async def open_endpoint(
     name: str, bind_host: str, bind_port: int, on_datagram: Callable[[bytes, Address], None]
 ) -> DatagramEndpoint:
     loop = asyncio.get_running_loop()
-    _, endpoint = await loop.create_datagram_endpoint(
-        lambda: DatagramEndpoint(name, on_datagram), local_addr=(bind_host, bind_port)
-    )
-    return endpoint
+    sock = socket.socket(socket.AF_INET6 if ":" in bind_host else socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setblocking(False)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        except OSError as exc:  # not fatal: the default buffer still works
+            log.debug("%s: SO_RCVBUF not set: %s", name, exc)
+        sock.bind((bind_host, bind_port))
+    except BaseException:
+        sock.close()
+        raise
+    return DatagramEndpoint(name, on_datagram, sock, loop)
 
 
 def bind_host_for(url: LinkUrl) -> str:

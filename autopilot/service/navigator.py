@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -72,7 +73,14 @@ from autopilot.mission_executor import (
     Target,
     TargetKind,
 )
-from autopilot.planner import PlannedRoute, PlanningError, plan_recovery_route, plan_route, plan_shortest_route
+from autopilot.planner import (
+    PlannedRoute,
+    PlanningError,
+    check_endpoint,
+    plan_recovery_route,
+    plan_route,
+    plan_shortest_route,
+)
 from autopilot.replanning import ReplanMonitor
 from autopilot.service import tuning
 from autopilot.service.commander import Mode
@@ -98,6 +106,37 @@ RESPREAD_THETA_SIGMA_RAD = 0.2  # heading sigma of a re-spread (a divergence may
 Notice = tuple[int, str]  # (MAV_SEVERITY, text)
 
 
+@dataclass(frozen=True, kw_only=True)
+class GoalPacing:
+    """How often ground-station goals are planned (:meth:`Navigator.request_goal`).
+
+    A plan costs ~10-20 ms on the toy map (far more on survey maps); a station streaming distinct
+    setpoints at 100/s had every one planned at once, which took more CPU than the lockstep loop
+    itself (issue 11: the simulation ran ~7x slower). Planning is rate-limited instead, the
+    latest goal winning: after a plan the next one waits ``min_interval_s`` of wall time, and at
+    least ``1 / max_duty`` times as long as that plan took, so goal planning uses at most
+    ``max_duty`` of the loop whatever the map. A plan the planner refused is followed by the duty
+    bound only (a refusal is mostly a quick check, and the next goal should not wait behind it)."""
+
+    min_interval_s: float = 0.2
+    max_duty: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.min_interval_s) and self.min_interval_s >= 0):
+            raise ValueError(f"min_interval_s must be finite and >= 0, got {self.min_interval_s!r}")
+        if not (math.isfinite(self.max_duty) and 0 < self.max_duty <= 1):
+            raise ValueError(f"max_duty must be in (0, 1], got {self.max_duty!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PendingGoal:
+    """A ground-station goal waiting for its plan (the latest request only)."""
+
+    east_m: float
+    north_m: float
+    depth_m: float
+
+
 class ParamSource(Protocol):
     """The parameter table as the navigator reads it (``ParamTable``)."""
 
@@ -108,6 +147,13 @@ class ParamSource(Protocol):
 
 class GoalRefused(ValueError):
     """A goal that cannot be flown; the message says why (it becomes the STATUSTEXT)."""
+
+
+GOAL_SAME_M = 0.01  # a goal this close to the current one (position and depth) is the same goal
+
+
+def _same_goal(a, b) -> bool:
+    return math.hypot(a.east_m - b.east_m, a.north_m - b.north_m) < GOAL_SAME_M and abs(a.depth_m - b.depth_m) < GOAL_SAME_M
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -189,6 +235,11 @@ class _ServiceCore(AutopilotCore):
         if changes:
             self._follower = WaypointFollower(waypoints_en_m, replace(self.config.guidance, **changes))
 
+    def set_cruise_speed(self, cruise_speed_m_s: float) -> None:
+        """The route being flown goes on at this speed from where the follower is."""
+        if self._follower is not None:
+            self._follower.set_cruise_speed(cruise_speed_m_s)
+
 
 class Navigator:
     """Surface/dive behaviour and goal following around one AutopilotCore."""
@@ -201,10 +252,15 @@ class Navigator:
         *,
         surface: SurfaceFixParams = SurfaceFixParams(),
         calibration_s: float | None = None,
+        goal_pacing: GoalPacing = GoalPacing(),
     ) -> None:
         """``calibration_s``: the IMU rest calibration arming waits for (None: the map's flight
         profile's); the surface fix completes after max(surface.settle_s, calibration_s)."""
         self._map = bathymetry
+        self._goal_pacing = goal_pacing
+        self._pending_goal: PendingGoal | None = None
+        self._next_goal_plan_s = -math.inf  # wall clock: request_goal plans at once from then on
+        self.goal_plans = 0  # goals planned since start (request_goal, set_goal; tests)
         self._params = params
         self._rng = rng
         self._core: AutopilotCore | None = None
@@ -261,6 +317,11 @@ class Navigator:
         self._mission_settings: ExecutorSettings | None = None
         self._replan = ReplanMonitor()
         self._go_arounds_announced = 0  # of the route being flown
+        # A GCS's DO_PAUSE_CONTINUE: hold where the vehicle is (GUIDED keeps its goal, AUTO pauses
+        # its mission) until continued or the mode changes; and its DO_CHANGE_SPEED (None = the
+        # route's own speed), applied to the route being flown and to later ones.
+        self._paused = False
+        self._speed_override_m_s: float | None = None
         self.replans = 0  # routes planned again since start (telemetry, tests)
 
     # --- state for telemetry -------------------------------------------------------------------
@@ -434,8 +495,15 @@ class Navigator:
             self._home_frozen = True
 
     # --- goals -----------------------------------------------------------------------------
-    def set_goal(self, east_m: float, north_m: float, depth_m: float | None) -> Goal:
-        """Plan from the current estimate to the goal; keep the previous goal if this fails."""
+    @property
+    def pending_goal(self) -> PendingGoal | None:
+        """The latest goal request waiting for its plan (:meth:`request_goal`), or None."""
+        return self._pending_goal
+
+    def _checked_goal(self, east_m: float, north_m: float, depth_m: float | None) -> PendingGoal:
+        """What can be refused without planning (cheap: the GCS gets its answer at once, even
+        when the goal then waits for its plan): not finite, depth, no estimate, and the planner's
+        own checks of the goal's cell (off the map, land, too shallow)."""
         values = self._params.values()
         if depth_m is None:
             depth_m = float(values["NAV_DEPTH"])
@@ -443,9 +511,76 @@ class Navigator:
             raise GoalRefused(f"goal ({east_m}, {north_m}) is not a finite position")
         if not (math.isfinite(depth_m) and 0.0 <= depth_m <= MAX_DEPTH_M):
             raise GoalRefused(f"goal depth {depth_m:g} m outside 0..{MAX_DEPTH_M:g} m")
-        est = self.estimate
-        if self._core is None or est is None:
+        if self._core is None or self.estimate is None:
             raise GoalRefused("no position estimate yet")
+        try:
+            check_endpoint(self._map, (east_m, north_m), "goal", vehicle_depth_m=depth_m,
+                           clearance_m=float(values["PLN_CLEARANCE"]))
+        except PlanningError as exc:
+            raise GoalRefused(str(exc)) from None
+        return PendingGoal(east_m=float(east_m), north_m=float(north_m), depth_m=float(depth_m))
+
+    def request_goal(self, east_m: float, north_m: float, depth_m: float | None, *,
+                     wall_time_s: float) -> Goal | None:
+        """A goal from a ground station, planned at most as often as :class:`GoalPacing` allows.
+
+        Refused at once (GoalRefused) for what needs no plan. If the last plan was long enough
+        ago it is planned now: the Goal, or GoalRefused with the planner's reason (the previous
+        goal is kept). Otherwise it becomes the pending goal, replacing an older pending one
+        (the latest wins), and None is returned; :meth:`plan_pending_goal` plans it once the
+        interval is over and says in a notice if it was refused. The current goal again (a
+        station streaming its setpoint) drops a pending one and plans nothing."""
+        goal = self._checked_goal(east_m, north_m, depth_m)
+        current = self._goal
+        if current is not None and _same_goal(current, goal):
+            self._pending_goal = None
+            return current
+        if wall_time_s < self._next_goal_plan_s:
+            if self._pending_goal is None:
+                log.debug("goal (%.1f, %.1f) waits for its plan (%.3f s)", goal.east_m, goal.north_m,
+                          self._next_goal_plan_s - wall_time_s)
+            self._pending_goal = goal
+            return None
+        return self._plan_paced(goal, wall_time_s)
+
+    def plan_pending_goal(self, *, wall_time_s: float) -> bool:
+        """Plan the pending goal if its time has come; True if a plan was attempted (a refusal
+        keeps the previous goal and becomes a WARNING notice, as a SET_POSITION_TARGET's does)."""
+        goal = self._pending_goal
+        if goal is None or wall_time_s < self._next_goal_plan_s:
+            return False
+        self._pending_goal = None
+        try:
+            self._plan_paced(goal, wall_time_s)
+        except GoalRefused as exc:
+            log.info("goal (%.1f, %.1f) refused: %s", goal.east_m, goal.north_m, exc)
+            self._notices.append((mavlink.MAV_SEVERITY_WARNING, f"Goal refused: {exc}"))
+        return True
+
+    def _plan_paced(self, goal: PendingGoal, wall_time_s: float) -> Goal:
+        started_s = time.perf_counter()  # what the plan costs, whatever clock wall_time_s is
+        pacing = self._goal_pacing
+        try:
+            planned = self.set_goal(goal.east_m, goal.north_m, goal.depth_m)
+        except GoalRefused:
+            # Only the duty bound: a refusal is mostly a quick check (off the map, on land), and
+            # the operator's next goal (or a DO_REPOSITION, whose ACK carries the verdict when it
+            # is planned at once) should not wait behind it.
+            self._next_goal_plan_s = wall_time_s + (time.perf_counter() - started_s) / pacing.max_duty
+            raise
+        self._next_goal_plan_s = wall_time_s + max(pacing.min_interval_s,
+                                                   (time.perf_counter() - started_s) / pacing.max_duty)
+        return planned
+
+    def set_goal(self, east_m: float, north_m: float, depth_m: float | None) -> Goal:
+        """Plan from the current estimate to the goal now (unpaced: ground-station goals go
+        through :meth:`request_goal`); keep the previous goal if this fails."""
+        values = self._params.values()
+        checked = self._checked_goal(east_m, north_m, depth_m)
+        depth_m = checked.depth_m
+        est = self.estimate
+        self._pending_goal = None  # older than this one
+        self.goal_plans += 1
         planner = plan_route if int(values["PLN_AWARE"]) else plan_shortest_route
         try:
             route = planner(
@@ -476,6 +611,38 @@ class Navigator:
         # A cleared goal just stops being followed (the follower keeps its route until the next).
         self._goal = None
         self._goal_reached = False
+        self._pending_goal = None  # asked for in a mode or a world that is gone
+
+    @property
+    def paused(self) -> bool:
+        return self._paused
+
+    def set_paused(self, paused: bool) -> None:
+        """DO_PAUSE_CONTINUE: hold (zero thrust at the commanded depth; an AUTO mission is
+        suspended, MISSION_CURRENT says PAUSED) or go on from where the vehicle is. The service
+        checks the mode; a mode change or disarming ends a pause (:meth:`end_pause`)."""
+        self._paused = bool(paused)
+        self._mission_force = True  # the executor hears of it at the next frame
+
+    def end_pause(self) -> None:
+        self._paused = False
+
+    @property
+    def speed_override_m_s(self) -> float | None:
+        return self._speed_override_m_s
+
+    def set_speed_override(self, speed_m_s: float | None) -> None:
+        """DO_CHANGE_SPEED as a command: fly the current route (from where the follower is) and
+        every later one at ``speed_m_s``; None = back to each route's own speed (GUID_SPEED, or a
+        mission's DO_CHANGE_SPEED item, which also wins for the legs after it)."""
+        self._speed_override_m_s = None if speed_m_s is None else float(speed_m_s)
+        route = self._route
+        if self._core is None or route is None:
+            return
+        speed = self._speed_override_m_s
+        if speed is None:
+            speed = route.cruise_speed_m_s if route.cruise_speed_m_s is not None else self._core.config.guidance.cruise_speed_m_s
+        self._core.set_cruise_speed(speed)
 
     # --- the per-frame step ----------------------------------------------------------------------
     def restart(self) -> None:
@@ -776,6 +943,9 @@ class Navigator:
             return ZERO_COMMAND
         if mode is Mode.MANUAL:
             return self._manual(sample, manual, wall_time_s)
+        if self._paused and mode in (Mode.GUIDED, Mode.AUTO):
+            self._mission.disengage()  # an active mission is PAUSED; continuing resumes it
+            return replace(ZERO_COMMAND, depth_cmd_m=self._depth_cmd_m)
         if mode is Mode.AUTO:
             return self._auto(sample, step_cmd)
         if mode is Mode.GUIDED and self._goal is not None and not self._goal_reached:
@@ -833,7 +1003,10 @@ class Navigator:
         assert self._core is not None
         self._route_counter += 1
         self._route = replace(route, route_id=self._route_counter)
-        self._core.set_route(route.route.waypoints_en_m, cruise_speed_m_s=route.cruise_speed_m_s,
+        # A mission's own DO_CHANGE_SPEED item is the later word for its legs; a GCS's command
+        # speed otherwise (set_speed_override).
+        speed = route.cruise_speed_m_s if route.cruise_speed_m_s is not None else self._speed_override_m_s
+        self._core.set_route(route.route.waypoints_en_m, cruise_speed_m_s=speed,
                              acceptance_radius_m=route.acceptance_radius_m)
         self._go_arounds_announced = 0
         if route.source != "mission":

@@ -47,10 +47,8 @@ import glob
 import json
 import logging
 import math
-import os
 import re
 import struct
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -60,6 +58,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.service.state_files import move_aside, remove_stale_temporaries
 from mission.bounded_json import InputLimitError, loads_bounded, read_file_bounded
+from mission.mission_files import write_text_atomically
 
 log = logging.getLogger(__name__)
 
@@ -348,19 +347,7 @@ class ParamStore:
             raise StoreUnavailable(errno.EROFS, self._unavailable)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         text = json.dumps({"format": STORE_FORMAT, "params": dict(sorted(values.items()))}, indent=2) + "\n"
-        fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", suffix=".tmp", dir=self.path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
+        write_text_atomically(self.path, text, temp_prefix=self.path.name + ".")
 
 
 def parse_store(data: bytes) -> dict[str, float]:

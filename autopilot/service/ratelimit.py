@@ -20,11 +20,15 @@ class TokenBucket:
         self._clock_s = clock_s
         self._last_s = clock_s()
 
-    def take(self) -> bool:
+    def available(self) -> float:
+        """The tokens there are now (nothing taken)."""
         now = self._clock_s()
         self._tokens = min(self._burst, self._tokens + (now - self._last_s) * self._rate)
         self._last_s = now
-        if self._tokens >= 1.0:
+        return self._tokens
+
+    def take(self) -> bool:
+        if self.available() >= 1.0:
             self._tokens -= 1.0
             return True
         return False

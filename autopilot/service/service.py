@@ -7,16 +7,20 @@ One event loop runs everything:
   the two processes allow, and every frame boundary is a point where ground-station datagrams
   get handled too (nothing blocks the loop for longer than one frame; planning is synchronous,
   milliseconds on the built-in maps, and so happens at a frame boundary, which keeps lockstep
-  runs deterministic);
+  runs deterministic; ground-station goals are rate-limited, see below);
 - a 10 ms wall-clock tick: retransmission of an unanswered frame (``retransmit_s``), keep-alive
   resends while holding or while the simulator is lost (``keepalive_s``), watchdogs (credited
   with the loop's own stalls), telemetry streams, paced PARAM_REQUEST_LIST transfers, peer
   expiry and tlog flushes.
 
 Ground-station datagrams do bounded work (issue 11): at most MAX_FRAMES_PER_DATAGRAM frames are
-parsed, each peer has a frame budget, PARAM_REQUEST_LIST only starts (or extends) the peer's one
-list transfer; an address takes a peer slot once it sent a well-formed message, and a full
-table evicts its least recently heard peer.
+parsed, and no more than the peer's frame budget (good and bad frames alike) has left; the
+messages are queued per peer and handled by _serve_requests, once per loop iteration,
+round-robin with a budget per peer and per pass; PARAM_REQUEST_LIST only starts (or extends)
+the peer's one list transfer; GUIDED goals are planned at most once per
+:class:`~autopilot.service.navigator.GoalPacing` interval, the latest winning; an address takes a
+peer slot once it sent a well-formed message, and a full table evicts its least recently heard
+peer.
 
 Missions: :class:`mission.mission_protocol.VehicleMissionServer` is the vehicle's end of the
 mission protocol (wired as ``docs/missions.md`` says): ground-station messages in its
@@ -51,6 +55,7 @@ import glob
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -71,12 +76,15 @@ from autopilot.service.state_files import fsync_directory, move_aside, remove_st
 from autopilot.service.ratelimit import RateLimitedLog, TokenBucket
 from autopilot.service.sim_link import FrameKind, Received, SimSession
 from autopilot.service.streams import StreamScheduler
+from autopilot.service.replay_log import ReplayRecorder
 from autopilot.service.tlog import TlogWriter
+from autopilot.service.vehicle_signing import VehicleSigning
 from autopilot.service.vehicle_state import SensorHealth, VehicleState
 from mission.bathymetry import BathymetryMap
 from mission.mission_files import MissionFileError, read_mission_file, write_mission_file
 from mission.mission_items import FRAME_GLOBAL, GeoPosition, MissionValidator, VehicleLimits
 from mission.mission_protocol import PlanAccepted, Step, UploadFailed, VehicleMissionServer
+from mission.signing import SigningState
 from mission.vehicle_interface import ActuatorCommand
 
 from telemetry import adapters as zenoh_adapters
@@ -113,31 +121,47 @@ PARAM_VALUES_PER_TICK = 40
 # A tick later than this is the loop's own stall (a long callback), not link silence: the
 # watchdogs are credited with it (failsafe.Watchdog.excuse). Scheduling jitter stays below it.
 STALL_THRESHOLD_S = 0.1
+# Ground-station requests are queued per peer by the datagram callback (which only parses, and
+# no further than the peer's frame budget) and served by _serve_requests, scheduled once per
+# event-loop iteration: round-robin over the peers with something queued, at most
+# REQUESTS_PER_PEER_PER_PASS each and REQUESTS_PER_PASS in all, then the loop's I/O (simulator
+# frames, other stations' datagrams) runs again. A flooding station's backlog therefore delays
+# another station's request by at most one pass (~REQUESTS_PER_PASS handlers, a few ms), never
+# by the flood's length. A queue holds at most PEER_INBOX_MAX (the frame budget's burst: what the
+# budget admits at once always fits); beyond that it is dropped and counted.
+REQUESTS_PER_PEER_PER_PASS = 8
+REQUESTS_PER_PASS = 32
+PEER_INBOX_MAX = int(PEER_FRAMES_BURST)
 
 
 class GcsPeer:
     """A ground station on one link: parser/packer plus its own stream intervals."""
 
     def __init__(self, link: GcsLink, address: Address, sysid: int, now_s: float, *, fixed: bool,
-                 param_count: int, clock_s: Callable[[], float] = time.monotonic) -> None:
+                 param_count: int, clock_s: Callable[[], float] = time.monotonic,
+                 signing: SigningState | None = None) -> None:
         self.link = link
         self.address = address
-        self.mav = MavlinkPeer(link_name=str(link.url), address=address, sysid=sysid)
+        self.mav = MavlinkPeer(link_name=str(link.url), address=address, sysid=sysid, signing=signing,
+                               secure=link.secure, link_id=link.link_id)
         self.streams = StreamScheduler(now_s)
         self.param_list = ParamListTransfer(param_count)  # at most one list in flight per peer
         self.frame_budget = TokenBucket(rate_per_s=PEER_FRAMES_PER_S, burst=PEER_FRAMES_BURST, clock_s=clock_s)
         self.dropped_frames = 0  # over MAX_FRAMES_PER_DATAGRAM or the frame budget
         self.fixed = fixed  # udpout: the configured peer, never expires
         self.told_notices = False  # the start-up notices went to it (on its first GCS HEARTBEAT)
+        self.inbox: deque[mavlink.MAVLink_message] = deque()  # parsed, admitted, not yet handled
 
     def __repr__(self) -> str:
         return f"GcsPeer({self.link.url} <-> {self.address[0]}:{self.address[1]})"
 
 
 class GcsLink:
-    def __init__(self, url: LinkUrl, endpoint: DatagramEndpoint) -> None:
+    def __init__(self, url: LinkUrl, endpoint: DatagramEndpoint, *, secure: bool = False, link_id: int = 0) -> None:
         self.url = url
         self.endpoint = endpoint
+        self.secure = secure  # --secure-gcs: SETUP_SIGNING and unsigned frames accepted (vehicle_signing)
+        self.link_id = link_id  # our signing link_id on it
         self.peers: dict[Address, GcsPeer] = {}
 
 
@@ -208,8 +232,20 @@ class AutopilotService:
         self._links: list[GcsLink] = []
         self._last_tick_s: float | None = None  # for measuring the loop's own stalls
         self._param_rr = 0  # round-robin start over the peers sending a parameter list
+        self._serve_rr = 0  # round-robin start over the peers with queued requests
+        self._serve_scheduled = False  # a _serve_requests pass is due in the next loop iteration
+        # MAVLink signing: one state for every ground-station peer (a bad key file raised earlier).
+        self.signing = VehicleSigning(state_dir=config.state_dir, key=config.signing_key,
+                                      key_source=config.signing_key_source, require=config.require_signing,
+                                      gcs_urls=(*config.gcs, *config.secure_gcs), unix_s=unix_s,
+                                      monotonic_s=monotonic_s)
+        self._notices.extend(self.signing.notices)
         tlog_path = config.tlog_path or config.state_dir / time.strftime("lauv-autopilot-%Y%m%d-%H%M%S.tlog")
         self.tlog = TlogWriter(tlog_path, clock_s=unix_s)
+        # What a replay needs beyond the messages (seed, map, parameters): tlog-only records, first.
+        self._replay_log = ReplayRecorder(self.tlog, sysid=self.sysid)
+        self._replay_log.start(seed_sequence=seed_seq, map_spec=config.map_spec, bathymetry=bathymetry,
+                               lockstep=config.lockstep, params=self.params)
         # Missions (docs/missions.md, "Integrating into the autopilot service").
         self.missions = VehicleMissionServer(validator=self._mission_validator(), sysid=self.sysid, compid=1,
                                              on_plan_accepted=self._persist_plan)
@@ -222,7 +258,8 @@ class AutopilotService:
         sim = self.config.sim
         self._sim_endpoint = await open_endpoint("sim", bind_host_for(sim), 0, self._on_sim_datagram)
         now = self._now()
-        for url in self.config.gcs:
+        links = [(url, False) for url in self.config.gcs] + [(url, True) for url in self.config.secure_gcs]
+        for link_id, (url, secure) in enumerate(links):
             link_box: list[GcsLink] = []
             endpoint = await open_endpoint(
                 str(url),
@@ -231,7 +268,7 @@ class AutopilotService:
                 lambda data, addr, box=link_box: self._on_gcs_datagram(box[0], data, addr),
             )
             bound = url.with_port(endpoint.local_port) if url.scheme == "udpin" else url
-            link = GcsLink(bound, endpoint)
+            link = GcsLink(bound, endpoint, secure=secure, link_id=link_id)
             link_box.append(link)
             if url.scheme == "udpout":
                 addr = (url.ip, url.port)
@@ -250,8 +287,10 @@ class AutopilotService:
         return [link.url for link in self._links]
 
     def ready_line(self) -> str:
-        gcs = ",".join(str(u) for u in self.gcs_urls)
-        return f"LAUV-AUTOPILOT READY gcs={gcs} sim={self.config.sim} sysid={self.sysid}"
+        gcs = ",".join(str(link.url) for link in self._links if not link.secure)
+        secure = ",".join(str(link.url) for link in self._links if link.secure)
+        return f"LAUV-AUTOPILOT READY gcs={gcs} sim={self.config.sim} sysid={self.sysid}" + (
+            f" secure={secure}" if secure else "")
 
     async def run(self, stop: asyncio.Event) -> None:
         await self.start()
@@ -270,6 +309,7 @@ class AutopilotService:
             link.endpoint.close()
         if self._sim_endpoint is not None:
             self._sim_endpoint.close()
+        self.signing.close()
         self.tlog.close()
 
     # --- simulator link -----------------------------------------------------------------------
@@ -481,6 +521,11 @@ class AutopilotService:
         self._publish_status()
         self._streams(now)
         self._send_param_lists()
+        if (notice := self.signing.poll()) is not None:  # periodic save; refusals grew: a bounded report
+            self._text(*notice)
+        if self.navigator.plan_pending_goal(wall_time_s=now):  # coalesced GUIDED goals (GoalPacing)
+            self._after_decision()
+            self._wake()
         self._expire_peers(now)
         if now - self._last_flush_s >= TLOG_FLUSH_S:
             self.tlog.flush()
@@ -564,6 +609,7 @@ class AutopilotService:
         st.nav_surfacing = st.nav_diverged and nav.divergence.surfacing
         self._refresh_mission_fields()
         st.sonar_range_m = sample.sonar_range_m if sample is not None else math.nan
+        st.signing_refused = self.signing.refused_counts
         prearm = self.prearm_problem()
         st.health = SensorHealth(
             imu=fresh and nav.imu_ok,
@@ -578,7 +624,8 @@ class AutopilotService:
 
     # --- ground stations ----------------------------------------------------------------------
     def _new_peer(self, link: GcsLink, addr: Address, now: float, *, fixed: bool) -> GcsPeer:
-        return GcsPeer(link, addr, self.sysid, now, fixed=fixed, param_count=self.params.count, clock_s=self._now)
+        return GcsPeer(link, addr, self.sysid, now, fixed=fixed, param_count=self.params.count, clock_s=self._now,
+                       signing=self.signing.state)
 
     def _admit(self, link: GcsLink, peer: GcsPeer, now: float) -> bool:
         """A new address that sent a well-formed message takes a slot. When the table is full
@@ -602,16 +649,33 @@ class AutopilotService:
         return True
 
     def _on_gcs_datagram(self, link: GcsLink, data: bytes, addr: Address) -> None:
+        """Parse (bounded), admit and queue; the requests are handled by _serve_requests."""
         now = self._now()
         peer = link.peers.get(addr)
         known = peer is not None
         if peer is None:
             # Not in the table until it sends one well-formed message: garbage takes no slot.
             peer = self._new_peer(link, addr, now, fixed=False)
-        parsed = peer.mav.parse(data, max_frames=MAX_FRAMES_PER_DATAGRAM)
+        # Parsing costs ~45 us a frame: a peer over its frame budget is not parsed further than
+        # the budget would let through (a flood of MTU-sized datagrams cost 1.4 ms each).
+        tokens = int(peer.frame_budget.available())
+        if tokens < 1:
+            peer.dropped_frames += 1
+            self._ratelog(logging.WARNING, f"gcs-flood:{addr}", "flood from %s: datagram of %d bytes over budget "
+                          "not parsed (%d dropped from this peer so far)", addr, len(data), peer.dropped_frames)
+            return
+        parsed = peer.mav.parse(data, max_frames=min(MAX_FRAMES_PER_DATAGRAM, tokens))
+        if peer.mav.refused_last:  # signing: unsigned / bad signature / replayed (not comm errors)
+            self.signing.refused(peer.mav.refused_last, addr, str(link.url))
+            if not known and self.signing.hint_due(addr):
+                # A signed HEARTBEAT (no slot, bounded per address): a station without the key
+                # learns that we sign, one with a slow clock takes our timestamp (vehicle_signing).
+                self._send_gcs(peer, self._build(mavlink.MAVLINK_MSG_ID_HEARTBEAT, self._unix()))
         if parsed.errors:
             self.state.comm_errors += len(parsed.errors)
             self._ratelog(logging.INFO, f"gcs-malformed:{addr}", "malformed datagram from %s: %s", addr, parsed.errors[0])
+            for _ in parsed.errors:  # a bad frame costs its parse as a good one does: same budget
+                peer.frame_budget.take()
         if not parsed.messages:
             return  # nothing heard: garbage neither refreshes a peer nor keeps it alive
         if not known and not self._admit(link, peer, now):
@@ -623,38 +687,83 @@ class AutopilotService:
                 messages = messages[:taken]
                 break
         dropped = len(parsed.messages) - len(messages)
+        for msg in messages:
+            self.tlog.write_message(msg)
+            if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == 1:
+                continue  # our own traffic looped back
+            if len(peer.inbox) >= PEER_INBOX_MAX:
+                dropped += 1
+                continue
+            peer.inbox.append(msg)
         if dropped or parsed.unparsed_bytes:
             peer.dropped_frames += dropped
             self._ratelog(logging.WARNING, f"gcs-flood:{addr}",
                           "flood from %s: %d frames over budget dropped, %d bytes past %d frames not parsed "
                           "(%d dropped from this peer so far)", addr, dropped, parsed.unparsed_bytes,
-                          MAX_FRAMES_PER_DATAGRAM, peer.dropped_frames)
-        for msg in messages:
-            self.tlog.write_message(msg)
-            if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == 1:
-                continue  # our own traffic looped back
-            if self.missions.handles(msg):
-                try:
-                    # The address as well as the ids owns a transfer: two ground stations with
-                    # the same 255/190 on two ports must not feed one upload (issue 11).
-                    step = self.missions.receive(msg, now_s=self._now(), peer=peer, address=addr)
-                except Exception:  # a bug in the mission machine must not stop the vehicle
-                    log.exception("error handling %s from %s", msg.get_type(), addr)
-                    continue
-                self._route_mission(step)
-                continue
-            try:
-                replies = self.protocol.handle(msg, peer)
-            except Exception:  # a bug in one handler must not stop the vehicle
-                log.exception("error handling %s from %s", msg.get_type(), addr)
-                continue
-            self._route(replies, peer)
-            if replies.param_list:
-                peer.param_list.request()  # sent paced from the tick (_send_param_lists)
-            if (not peer.told_notices and msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT
-                    and msg.type == mavlink.MAV_TYPE_GCS):
-                self._tell_notices(peer)
+                          min(MAX_FRAMES_PER_DATAGRAM, tokens), peer.dropped_frames)
+        if peer.inbox:
+            self._schedule_serve()
+
+    def _schedule_serve(self) -> None:
+        if self._serve_scheduled:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # driven without a loop (in-memory tests): serve at once
+            self._serve_requests()
+            return
+        self._serve_scheduled = True
+        loop.call_soon(self._serve_requests)  # after this iteration's I/O callbacks
+
+    def _serve_requests(self) -> None:
+        """One pass over the queued requests (see REQUESTS_PER_PASS); another pass is scheduled
+        for the next loop iteration while any remain."""
+        self._serve_scheduled = False
+        queued = [p for p in self._peers() if p.inbox]  # an evicted or expired peer's queue goes with it
+        if not queued:
+            return
+        start = self._serve_rr % len(queued)
+        self._serve_rr = start + 1
+        budget = REQUESTS_PER_PASS
+        for peer in queued[start:] + queued[:start]:
+            for _ in range(min(REQUESTS_PER_PEER_PER_PASS, budget)):
+                if not peer.inbox:
+                    break
+                self._handle_gcs_message(peer, peer.inbox.popleft())
+                budget -= 1
+            if budget <= 0:
+                break
         self._wake()
+        if any(p.inbox for p in self._peers()):
+            self._schedule_serve()
+
+    def _handle_gcs_message(self, peer: GcsPeer, msg: mavlink.MAVLink_message) -> None:
+        addr = peer.address
+        if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:
+            if msg.target_system in (0, self.sysid) and msg.target_component in (0, 1):
+                self._text(*self.signing.handle_setup_signing(msg, secure=peer.link.secure, link=str(peer.link.url)))
+            return
+        if self.missions.handles(msg):
+            try:
+                # The address as well as the ids owns a transfer: two ground stations with
+                # the same 255/190 on two ports must not feed one upload (issue 11).
+                step = self.missions.receive(msg, now_s=self._now(), peer=peer, address=addr)
+            except Exception:  # a bug in the mission machine must not stop the vehicle
+                log.exception("error handling %s from %s", msg.get_type(), addr)
+                return
+            self._route_mission(step)
+            return
+        try:
+            replies = self.protocol.handle(msg, peer)
+        except Exception:  # a bug in one handler must not stop the vehicle
+            log.exception("error handling %s from %s", msg.get_type(), addr)
+            return
+        self._route(replies, peer)
+        if replies.param_list:
+            peer.param_list.request()  # sent paced from the tick (_send_param_lists)
+        if (not peer.told_notices and msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT
+                and msg.type == mavlink.MAV_TYPE_GCS):
+            self._tell_notices(peer)
 
     def _tell_notices(self, peer: GcsPeer) -> None:
         """The start-up notices, to one ground station, once (on its first GCS HEARTBEAT).
@@ -882,6 +991,7 @@ class AutopilotService:
 
     # --- parameters ---------------------------------------------------------------------------
     def _on_param(self, name: str, value: float) -> None:
+        self._replay_log.param_changed(self.params, name)  # before anything reacts to it (lauv-replay)
         self.navigator.apply_params()
         if name == "PLN_CLEARANCE" and hasattr(self, "missions"):
             self.missions.validator = self._mission_validator()  # applies to the next validation
@@ -966,8 +1076,10 @@ class AutopilotService:
         return Outcome(ACCEPTED, f"Returning to launch at {depth:.0f} m depth", changed=True)
 
     def set_goal(self, east_m: float, north_m: float, depth_m: float | None) -> str | None:
+        # Paced (navigator.GoalPacing): planned now, or queued behind a plan made less than the
+        # interval ago (latest wins; a refusal then is a STATUSTEXT from the tick).
         try:
-            self.navigator.set_goal(east_m, north_m, depth_m)
+            self.navigator.request_goal(east_m, north_m, depth_m, wall_time_s=self._now())
         except GoalRefused as exc:
             log.info("goal (%.1f, %.1f) refused: %s", east_m, north_m, exc)
             return str(exc)
@@ -975,7 +1087,7 @@ class AutopilotService:
         return None
 
     def goal_is_current(self, east_m: float, north_m: float, depth_m: float | None) -> bool:
-        goal = self.navigator.goal
+        goal = self.navigator.pending_goal or self.navigator.goal  # the latest asked for
         if goal is None:
             return False
         depth = depth_m if depth_m is not None else self.params["NAV_DEPTH"]

@@ -180,3 +180,28 @@ class SimSession:
             distance=distance,
             sensor=sensor,
         )
+
+
+# --- offline use (lauv-replay): the same codec applied to the records of a .tlog -------------------
+# The replay tool goes through these (never through the simulator's package) so that the HIL codec
+# has one way into the autopilot's code, here.
+CodecError = hil_codec.CodecError
+
+
+def is_simulator_message(msg: mavlink.MAVLink_message) -> bool:
+    """Whether a message logged in a tlog came from the simulator (its component id), not from the
+    autopilot itself or a ground station: a tlog records both directions without saying which."""
+    return msg.get_srcComponent() == hil_codec.SIM_COMPONENT_ID
+
+
+def frame_truth(messages: list[mavlink.MAVLink_message], georef) -> hil_codec.TruthState | None:
+    """The ground truth a logged sensor frame carried (HIL_STATE_QUATERNION, in the map frame of
+    ``georef``), or None; for offline evaluation only, never for navigation. Raises CodecError for
+    a frame that does not decode."""
+    return hil_codec.decode_sensor_frame(messages, georef=georef).truth
+
+
+def decode_command(msg: mavlink.MAVLink_message) -> tuple[ActuatorCommand, int]:
+    """A logged HIL_ACTUATOR_CONTROLS as (the command, its frame counter); raises CodecError."""
+    cmd, counter, _ = hil_codec.decode_actuator_command(msg)
+    return cmd, counter

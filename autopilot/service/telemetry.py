@@ -118,15 +118,21 @@ def _depth(state: VehicleState) -> float:
 
 # --- identity -------------------------------------------------------------------------------------
 def heartbeat(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_message:
-    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    """ArduSub's HEARTBEAT (GCS_MAVLINK_Sub::base_mode): MAV_AUTOPILOT_ARDUPILOTMEGA with
+    MAV_TYPE_SUBMARINE, which is what ground stations key on to name ArduSub's mode numbers
+    (QGroundControl's ArduSub plugin, MAVProxy's mode_mapping_sub, MAVSDK's ArduPilot table).
+
+    base_mode as ArduSub builds it: STABILIZE and MANUAL_INPUT always (every ArduSub mode has
+    stick mixing), GUIDED in AUTO and GUIDED (ArduPilot never sets AUTO_ENABLED: that flag means
+    "finds its own goals"), SAFETY_ARMED when armed, CUSTOM_MODE always. system_status STANDBY
+    disarmed, ACTIVE armed, CRITICAL while a failsafe holds (the simulator link lost).
+    """
+    base = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+            | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
     if state.armed:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    if state.mode is Mode.MANUAL:
-        base |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-    elif state.mode is Mode.GUIDED:
+    if state.mode in (Mode.GUIDED, Mode.AUTO):
         base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-    elif state.mode is Mode.AUTO:
-        base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
     if state.sim_lost:
         status = mavlink.MAV_STATE_CRITICAL
     elif state.armed:
@@ -135,7 +141,7 @@ def heartbeat(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_mess
         status = mavlink.MAV_STATE_STANDBY
     return mavlink.MAVLink_heartbeat_message(
         type=mavlink.MAV_TYPE_SUBMARINE,
-        autopilot=mavlink.MAV_AUTOPILOT_GENERIC,
+        autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
         base_mode=base,
         custom_mode=int(state.mode),
         system_status=status,
@@ -227,9 +233,11 @@ def sys_status(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_mes
         # Simulator link quality: retransmitted actuator frames per 10 000 (centi-percent).
         drop_rate_comm=_clamp_int(10000 * state.sim_retransmissions / frames, 0, 10000),
         errors_comm=_clamp_int(state.comm_errors, 0, UINT16_MAX),
-        errors_count1=0,
-        errors_count2=0,
-        errors_count3=0,
+        # MAVLink signing refusals since start (docs/autopilot.md, "Signing"): unsigned, bad
+        # signature, replayed; saturating at 65535 like errors_comm.
+        errors_count1=_clamp_int(state.signing_refused[0], 0, UINT16_MAX),
+        errors_count2=_clamp_int(state.signing_refused[1], 0, UINT16_MAX),
+        errors_count3=_clamp_int(state.signing_refused[2], 0, UINT16_MAX),
         errors_count4=0,
     )
 

@@ -17,6 +17,7 @@ import os
 import struct
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -76,13 +77,32 @@ def packet_length(header: bytes) -> int | None:
     return None
 
 
-def read_tlog(path: Path) -> Iterator[tuple[float, mavlink.MAVLink_message]]:
+@dataclass
+class TlogScan:
+    """What :func:`read_tlog` found, filled in as it reads (for tools that must tell a damaged log
+    from a whole one: ``lauv-replay``). ``end_offset < size`` once it is exhausted: it stopped at
+    a torn record or at bytes that are no record (a truncated file, or not a tlog)."""
+
+    size: int = 0
+    end_offset: int = 0
+    records: int = 0
+    bad_packets: int = 0  # whole records whose packet did not parse (CRC, unknown id)
+
+    @property
+    def complete(self) -> bool:
+        return self.end_offset == self.size
+
+
+def read_tlog(path: Path, *, scan: TlogScan | None = None) -> Iterator[tuple[float, mavlink.MAVLink_message]]:
     """(wall time s, message) for every well-formed record of a ``.tlog``; stops at a torn tail.
 
-    A lighter reader than ``mavutil`` for the launcher and tests (no dialect guessing).
+    A lighter reader than ``mavutil`` for the launcher and tests (no dialect guessing). ``scan``,
+    if given, is kept up to date with where it got to.
     """
     parser = hil_codec.new_parser()
     data = Path(path).read_bytes()
+    scan = scan if scan is not None else TlogScan()
+    scan.size = len(data)
     pos = 0
     while pos + 8 + 3 <= len(data):
         (stamp_us,) = _STAMP.unpack_from(data, pos)
@@ -91,5 +111,10 @@ def read_tlog(path: Path) -> Iterator[tuple[float, mavlink.MAVLink_message]]:
             break
         packet = data[pos + 8 : pos + 8 + length]
         pos += 8 + length
-        for msg in hil_codec.parse_datagram(parser, packet).messages:
+        scan.end_offset = pos
+        scan.records += 1
+        parsed = hil_codec.parse_datagram(parser, packet)
+        if parsed.errors:
+            scan.bad_packets += 1
+        for msg in parsed.messages:
             yield stamp_us / 1e6, msg

@@ -70,6 +70,8 @@ class VehicleState:
     temperature_c: float = math.nan
     health: SensorHealth = field(default_factory=SensorHealth)
     comm_errors: int = 0
+    # Frames refused by MAVLink signing: (unsigned, bad signature, replayed), since start.
+    signing_refused: tuple[int, int, int] = (0, 0, 0)
     sim_retransmissions: int = 0
     sim_frames: int = 0
     # MISSION_CURRENT: the executor's current item, the plan's size and opaque_id, MAV_MISSION_STATE,
