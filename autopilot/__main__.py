@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -131,13 +132,43 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
     return config, a.log_level
 
 
+def reboot_argv(argv: Sequence[str], bound_links) -> list[str]:
+    """The command line a rebooted autopilot runs with: the same options, with the ground-station
+    links replaced by the ones it had bound (an OS-chosen udpin port stays the same port, so
+    ground stations keep their link across the reboot, as with a real vehicle's fixed ports)."""
+    out: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+            continue
+        if arg in ("--gcs", "--secure-gcs"):
+            skip = True
+            continue
+        if arg.startswith(("--gcs=", "--secure-gcs=")):
+            continue
+        out.append(arg)
+    for url, secure in bound_links:
+        out += ["--secure-gcs" if secure else "--gcs", str(url)]
+    return out
+
+
 def cli(argv: Sequence[str] | None = None) -> None:
     """Console entry point ``lauv-autopilot``."""
-    config, level = parse_config(argv)
+    args = list(sys.argv[1:] if argv is None else argv)
+    config, level = parse_config(args)
     logging.basicConfig(stream=sys.stderr, level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from autopilot.service.service import main
+    from autopilot.service.service import EXIT_REBOOT, main
 
-    sys.exit(main(config))
+    bound: list = []
+    status = main(config, bound_links=bound)
+    if status == EXIT_REBOOT:
+        # PREFLIGHT_REBOOT_SHUTDOWN: a real restart (state files, parameters and mission read
+        # again, a new surface fix), in the same process id so a supervisor sees no exit.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execv(sys.executable, [sys.executable, "-m", "autopilot", *reboot_argv(args, bound)])
+    sys.exit(status)
 
 
 if __name__ == "__main__":

@@ -688,7 +688,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.environ.setdefault("LAUV_PF_THREADS", str(loaded.header.pf_threads))
         result = replay(loaded)
     except ReplayError as exc:
-        parser.error(str(exc))  # one line, exit status 2
+        # One line (argparse's form without its usage: the command line itself was well-formed).
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         paths = write_outputs(result, a.out, figure=a.figure)
     except OSError as exc:

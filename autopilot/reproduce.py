@@ -403,9 +403,18 @@ def _pm(mean: float, sd: float, seeds: int) -> str:
     return f"{mean:.2f} ± {sd:.2f}" if seeds > 1 else f"{mean:.2f}"
 
 
+def _mean_min(mean: float, low: float, seeds: int) -> str:
+    """mean / min, or the value alone for one seed."""
+    return f"{mean:.2f} / {low:.2f}" if seeds > 1 else f"{mean:.2f}"
+
+
 def markdown_table(rows: list[dict]) -> str:
+    """The results table; with one seed per row, its columns hold the values alone (no ± sd)."""
+    several = any(r["seeds"] > 1 for r in rows)
+    rmse_head = "rmse_m (mean ± sd)" if several else "rmse_m"
+    cons_head = "consistency (mean / min)" if several else "consistency"
     head = (
-        "| scenario | planner | seeds | rmse_m (mean ± sd) | rmse_m median | crlb_rmse_m | consistency (mean / min) "
+        f"| scenario | planner | seeds | {rmse_head} | rmse_m median | crlb_rmse_m | {cons_head} "
         "| final_error_m median | path_length_m | reached_goal | grounded |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|"
     )
@@ -415,7 +424,8 @@ def markdown_table(rows: list[dict]) -> str:
         lines.append(
             f"| {r['scenario']} | {r['planner']} | {r['seeds']} | {_pm(r['rmse_m'], r['rmse_std_m'], r['seeds'])} | "
             f"{r['rmse_median_m']:.2f} | {r.get('crlb_rmse_m', math.nan):.2f} | "
-            f"{cons:.2f} / {r.get('consistency_min', cons):.2f} | {r.get('final_error_median_m', r['final_error_m']):.2f} | "
+            f"{_mean_min(cons, r.get('consistency_min', cons), r['seeds'])} | "
+            f"{r.get('final_error_median_m', r['final_error_m']):.2f} | "
             f"{r['path_length_m']:.1f} | {r['reached_goal']:.2f} | {r['grounded']:.2f} |"
         )
     return "\n".join(lines)

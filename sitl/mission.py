@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot.service.commander import PREARM_PREFIX
 from mission import builtin_maps
 from mission.bathymetry import BathymetryMap
 from mission.flight_profile import FlightProfile
@@ -208,6 +209,8 @@ class FlightLog:
     mission_id: int = 0
     items_reached: list[int] = field(default_factory=list)
     mission_complete: bool = False
+    # (item seq, east_m, north_m) of the plan's items with a position, for the figure.
+    mission_waypoints_en_m: list[tuple[int, float, float]] = field(default_factory=list)
 
     @property
     def real_time_factor(self) -> float:
@@ -253,6 +256,19 @@ def mission_outline(plan: MissionPlan, bathy: BathymetryMap, start_en_m: tuple[f
             length += math.dist(here, point)
             here = point
     return here, length, extra
+
+
+def mission_waypoints_en_m(plan: MissionPlan, bathy: BathymetryMap) -> list[tuple[int, float, float]]:
+    """(seq, east_m, north_m) of every item of ``plan`` with a position of its own (waypoints,
+    loiters, surfacing at a point), numbered by seq as MISSION_CURRENT and MISSION_ITEM_REACHED
+    count them (``items_reached`` in results.json)."""
+    points = []
+    for seq, item in enumerate(plan.items):
+        position = getattr(item, "position", None) if isinstance(item, (Waypoint, LoiterTime, Surface)) else None
+        if position is not None:
+            east, north = _point_en(bathy, position)
+            points.append((seq, east, north))
+    return points
 
 
 def _mission_speed(plan: MissionPlan, default: float) -> float:
@@ -459,7 +475,7 @@ def arm_when_ready(gcs: GcsClient, timeout_s: float, *, retry_s: float = ARM_RET
             return
         if ack.result != mavlink.MAV_RESULT_TEMPORARILY_REJECTED or time.monotonic() > deadline:
             gcs.poll(0.3)  # the STATUSTEXT that says why may trail the ACK
-            why = [t for _, t in gcs.texts if t.startswith("Arming refused")][-1:]
+            why = [t for _, t in gcs.texts if t.startswith(PREARM_PREFIX)][-1:]
             raise RuntimeError(f"arming refused (result {ack.result}"
                                + (f", still after {timeout_s:.0f} s" if ack.result
                                   == mavlink.MAV_RESULT_TEMPORARILY_REJECTED else "")
@@ -582,6 +598,7 @@ def _fly_mission(gcs: GcsClient, config: FlightConfig, bathy: BathymetryMap, fli
                            f"{[t for _, t in gcs.texts if t.startswith('Mission')][-1:]}")
     flight.mission_items = len(plan)
     flight.mission_id = result.opaque_id
+    flight.mission_waypoints_en_m = mission_waypoints_en_m(plan, bathy)
     flight.planner = "localization-aware" if gcs.param_read("PLN_AWARE").param_value else "shortest"
     arm_when_ready(gcs, config.arm_timeout_s())
     start = gcs.wait_for("GLOBAL_POSITION_INT", 5.0)

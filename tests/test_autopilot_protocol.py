@@ -383,7 +383,7 @@ def test_telemetry_packs_and_uses_the_estimate():
     assert hb.system_status == mavlink.MAV_STATE_ACTIVE
     state.sim_lost = True
     assert telemetry.heartbeat(state, toy).system_status == mavlink.MAV_STATE_CRITICAL
-    assert telemetry.sys_status(state, toy).onboard_control_sensors_health == 0
+    assert telemetry.sys_status(state, toy).onboard_control_sensors_health == mavlink.MAV_SYS_STATUS_GEOFENCE  # no fence: healthy
     est_status = telemetry.estimator_status(VehicleState(sysid=1, estimate=est), toy)
     assert est_status.flags & mavlink.ESTIMATOR_POS_HORIZ_ABS and est_status.pos_horiz_accuracy == 1.5
     chunks = telemetry.statustexts(4, "x" * 120, chunk_id=7)

@@ -281,7 +281,7 @@ def test_commands_arm_mode_start():
 
 def test_a_long_refusal_is_printed_whole():
     """The vehicle's reason comes in 50-character STATUSTEXT chunks; lauv-mission prints it as one text."""
-    reason = ("Arming refused: IMU calibrating (12/120 s): the vehicle must rest at the surface "
+    reason = ("PreArm: IMU calibrating (12/120 s): the vehicle must rest at the surface "
               "until its biases are measured")
     assert len(reason) > 100
     with UdpVehicle(command_results={M.MAV_CMD_COMPONENT_ARM_DISARM: M.MAV_RESULT_TEMPORARILY_REJECTED},

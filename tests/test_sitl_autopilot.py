@@ -16,6 +16,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot.service import telemetry  # noqa: F401  registers PROTOCOL_VERSION (300) with pymavlink
 from mission.maps import load_map
 from sitl.gcs_client import GcsClient, GcsTimeout
 from sitl.processes import start_autopilot, start_sim
@@ -76,7 +77,7 @@ def test_arming_refused_until_the_surface_fix_settles(sitl):
     ack = gcs.arm()
     assert ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     assert ack.target_system == 255  # addressed back to the sender
-    assert "surface fix" in gcs.wait_text("Arming refused", 2.0)
+    assert "surface fix" in gcs.wait_text("PreArm:", 2.0)
 
 
 def test_autopilot_version_capabilities(sitl):
@@ -343,7 +344,85 @@ def test_bad_input_does_not_stop_the_vehicle(sitl):
     assert sitl["ap"].running and sitl["sim"].running
 
 
+def _rate_hz(gcs: GcsClient, kind: str, window_s: float = 2.0) -> float:
+    seen: list[float] = []
+    gcs.on_message = lambda m: seen.append(time.monotonic()) if m.get_type() == kind else None
+    try:
+        gcs.poll(window_s)
+    finally:
+        gcs.on_message = None
+    return len(seen) / window_s
+
+
+def test_protocol_version_data_streams_and_named_values(sitl):
+    gcs: GcsClient = sitl["gcs"]
+    # The MAVLink version handshake (QGroundControl asks it at connect): ACK, then PROTOCOL_VERSION.
+    ack = gcs.command_long(mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    version = gcs.wait_for("PROTOCOL_VERSION", 2.0)
+    assert (version.version, version.min_version, version.max_version) == (200, 100, 200)
+    # REQUEST_DATA_STREAM (MAVProxy, Mission Planner): POSITION at 10 Hz, then off, then back.
+    gcs.send(mavlink.MAVLink_request_data_stream_message(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 10, 1))
+    gcs.poll(0.5)
+    assert 7.0 <= _rate_hz(gcs, "GLOBAL_POSITION_INT") <= 13.0  # 10 Hz of wall clock, +-30 %
+    gcs.send(mavlink.MAVLink_request_data_stream_message(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 10, 0))
+    gcs.poll(0.5)
+    assert _rate_hz(gcs, "GLOBAL_POSITION_INT") == 0.0
+    assert _rate_hz(gcs, "HEARTBEAT", 1.5) > 0  # other streams untouched
+    assert gcs.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                            0).result == mavlink.MAV_RESULT_ACCEPTED  # back to the default
+    # The navigation state by name, 1 Hz: spread and ESS of the filter, the measured seafloor.
+    names = {}
+    deadline = time.monotonic() + 4.0
+    while len(names) < 5 and time.monotonic() < deadline:
+        m = gcs.wait_for("NAMED_VALUE_FLOAT", 2.0)
+        names[m.name.rstrip("\x00") if isinstance(m.name, str) else m.name.decode().rstrip("\x00")] = m.value
+    assert set(names) == {"NAV_SPREAD", "NAV_ESS", "NAV_NIS", "SEAFLOOR", "MAP_DEPTH"}, names
+    assert 0.0 < names["NAV_SPREAD"] < 10.0 and 0.0 < names["NAV_ESS"] <= 1.0
+    assert 20.0 < names["MAP_DEPTH"] <= 30.0  # the toy: a 30 m floor with 6 m hills
+
+
+def test_pause_continue_and_change_speed_while_flying(sitl):
+    gcs: GcsClient = sitl["gcs"]
+    hb = gcs.wait_heartbeat(3.0)
+    assert hb.custom_mode == GUIDED and hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # still on the goal
+    gcs.goal_local_ned(25.0, 60.0)  # a goal far enough to fly for a while
+    gcs.wait_text("Goal accepted", 3.0)
+    # DO_CHANGE_SPEED: out of range DENIED; 0.8 m/s ACCEPTED and flown (VFR_HUD groundspeed).
+    assert gcs.command_long(mavlink.MAV_CMD_DO_CHANGE_SPEED, 0, 5.0).result == mavlink.MAV_RESULT_DENIED
+    assert gcs.command_long(mavlink.MAV_CMD_DO_CHANGE_SPEED, 3, 1.0).result == mavlink.MAV_RESULT_DENIED
+    assert gcs.command_long(mavlink.MAV_CMD_DO_CHANGE_SPEED, 1, 0.8).result == mavlink.MAV_RESULT_ACCEPTED
+    gcs.poll(3.0)
+    slow = gcs.wait_for("VFR_HUD", 2.0).groundspeed
+    assert 0.5 < slow < 1.1, slow  # the estimate's speed, converging on 0.8 m/s
+    # Pause: ACCEPTED, the vehicle holds (zero thrust: VFR_HUD throttle 0); continue: it goes on.
+    ack = gcs.command_long(mavlink.MAV_CMD_DO_PAUSE_CONTINUE, 0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    gcs.wait_text("Paused", 2.0)
+    gcs.poll(0.5)
+    assert gcs.wait_for("VFR_HUD", 2.0).throttle == 0
+    assert gcs.command_long(mavlink.MAV_CMD_DO_PAUSE_CONTINUE, 0).result == mavlink.MAV_RESULT_ACCEPTED  # idempotent
+    assert gcs.command_long(mavlink.MAV_CMD_DO_PAUSE_CONTINUE, 7).result == mavlink.MAV_RESULT_DENIED
+    assert gcs.command_long(mavlink.MAV_CMD_DO_PAUSE_CONTINUE, 1).result == mavlink.MAV_RESULT_ACCEPTED
+    gcs.wait_text("Continuing in GUIDED", 2.0)
+    gcs.poll(0.5)
+    assert gcs.wait_for("VFR_HUD", 2.0).throttle > 0
+    # Reboot refused while armed (FAILED), as ArduPilot refuses it.
+    ack = gcs.command_long(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1)
+    assert ack.result == mavlink.MAV_RESULT_FAILED
+    assert "disarm first" in gcs.wait_text("Reboot refused", 2.0)
+
+
 def test_disarm_always_accepted(sitl):
     gcs: GcsClient = sitl["gcs"]
     assert gcs.disarm().result == mavlink.MAV_RESULT_ACCEPTED
     gcs.wait_heartbeat(3.0, predicate=lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def test_nav_land_surfaces_as_ardusub_does(sitl):
+    gcs: GcsClient = sitl["gcs"]
+    assert gcs.command_long(mavlink.MAV_CMD_NAV_LAND).result == mavlink.MAV_RESULT_ACCEPTED
+    gcs.wait_heartbeat(3.0, predicate=lambda m: m.custom_mode == SURFACE)
+    # Pause/continue only mean something in GUIDED and AUTO.
+    assert gcs.command_long(mavlink.MAV_CMD_DO_PAUSE_CONTINUE, 0).result == mavlink.MAV_RESULT_DENIED
+    assert gcs.set_mode(MANUAL).result == mavlink.MAV_RESULT_ACCEPTED

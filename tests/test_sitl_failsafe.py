@@ -72,7 +72,7 @@ def test_gcs_loss_then_simulator_loss_and_recovery(work):
         hb = gcs.wait_heartbeat(2.0)
         assert hb.custom_mode == SURFACE and hb.system_status == mavlink.MAV_STATE_CRITICAL
         status = gcs.wait_for("SYS_STATUS", 3.0)
-        assert status.onboard_control_sensors_health == 0
+        assert status.onboard_control_sensors_health == mavlink.MAV_SYS_STATUS_GEOFENCE  # only "no fence breached"
         # While the simulator is lost, only SURFACE is accepted.
         assert gcs.set_mode(GUIDED).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 

@@ -6,6 +6,7 @@ lauv-mission and MAVProxy with the key."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import socket
 import subprocess
@@ -271,7 +272,7 @@ def test_lauv_mission_with_the_key_uploads_and_without_it_fails_clearly(vehicles
     assert dl.returncode == 0 and "downloaded 5 items" in dl.stdout, dl.stderr
 
 
-def test_mavproxy_with_its_signing_module_uploads_a_mission(vehicles, tmp_path):
+def test_mavproxy_with_its_signing_module_uploads_and_flies_a_mission(vehicles, tmp_path):
     mavproxy = Path(sys.executable).parent / "mavproxy.py"
     if not mavproxy.exists():
         pytest.skip("MAVProxy is not installed in this environment")
@@ -282,11 +283,17 @@ def test_mavproxy_with_its_signing_module_uploads_a_mission(vehicles, tmp_path):
     # MAVProxy's 'signing key PASSPHRASE' = sha256(passphrase), the key file's 'passphrase:' form.
     cmd = [sys.executable, str(mavproxy), f"--master=udpout:127.0.0.1:{v.port}", "--target-system=1",
            "--target-component=1", "--non-interactive", "--no-state",
-           f"--cmd=signing key {PASSPHRASE};wp load {wpl};set requireexit True;repeat add 5 exit"]
+           f"--cmd=signing key {PASSPHRASE};wp load {wpl};repeat add 2 arm throttle;repeat add 3 mode AUTO;"
+           "set requireexit True;repeat add 20 exit"]
     r = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60, cwd=str(tmp_path),
                        start_new_session=True)  # MAVProxy always exits with status 1
     out = r.stdout
     assert "Sent all 6 waypoints" in out and "Got MISSION_ACK: TYPE_MISSION: ACCEPTED" in out, out[-3000:]
+    # ... and flew it: armed by MAVProxy's signed 'arm throttle', AUTO by its signed mode command.
+    assert "ARMED" in out and "AUTO>" in out, out[-3000:]
+    current = [int(n) for n in re.findall(r"^waypoint (\d+)$", out, re.MULTILINE)]  # MISSION_CURRENT as it advances
+    assert current and max(current) >= 3, out[-3000:]
+    assert "fence breach" not in out  # the GEOFENCE health bit of an ArduPilot vehicle without a fence
     dl = lauv_mission(v.port, "--signing-key", key_path, "download", tmp_path / "back.waypoints")
     assert dl.returncode == 0 and "downloaded 6 items" in dl.stdout, dl.stderr
     # Without the key MAVProxy's upload is refused: the plan stays the signed one.

@@ -40,6 +40,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 log = logging.getLogger(__name__)
 
+PREARM_PREFIX = "PreArm: "  # of an arming refusal's STATUSTEXT, as ArduPilot words it
 ARM_FORCE_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM: bypass the pre-arm checks
 
 
@@ -104,6 +105,7 @@ class Outcome:
     result: int  # MAV_RESULT
     text: str | None = None  # for the operator (STATUSTEXT), if any
     changed: bool = False
+    severity: int | None = None  # of that text; None: INFO when accepted, else WARNING
 
 
 class Commander:
@@ -125,7 +127,10 @@ class Commander:
         if self._armed:
             return Outcome(mavlink.MAV_RESULT_ACCEPTED)
         if prearm_problem is not None and not force:
-            return Outcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, f"Arming refused: {prearm_problem}")
+            # ArduPilot's form: "PreArm: <check>" at CRITICAL, which ground stations show
+            # prominently (QGroundControl pops CRITICAL texts up).
+            return Outcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, f"{PREARM_PREFIX}{prearm_problem}",
+                           severity=mavlink.MAV_SEVERITY_CRITICAL)
         self._armed = True
         note = f"Armed (forced: {prearm_problem})" if prearm_problem else "Armed"
         log.info(note)

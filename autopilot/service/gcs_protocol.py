@@ -29,6 +29,14 @@ to the sender:
 192    DO_REPOSITION                   goal at x/y (lat/lon), z = altitude (-depth; NaN = NAV_DEPTH);
                                        p2 bit 0 switches to GUIDED; DENIED for a goal that cannot be
                                        flown (STATUSTEXT says why), TEMPORARILY_REJECTED outside GUIDED
+21     NAV_LAND                        ArduSub's surfacing: mode SURFACE (position ignored, as ArduSub)
+193    DO_PAUSE_CONTINUE               p1 0 pause (hold: zero thrust at the commanded depth; an AUTO
+                                       mission is PAUSED), 1 continue; GUIDED or AUTO only (else DENIED)
+178    DO_CHANGE_SPEED                 p1 speed type 0/1 (through the water), p2 m/s: the route being
+                                       flown and later ones (-1 no change, -2 back to the default)
+246    PREFLIGHT_REBOOT_SHUTDOWN       p1 1 reboot (the process restarts itself), 2 shutdown (exits);
+                                       disarmed only (else FAILED, as ArduPilot)
+519    REQUEST_PROTOCOL_VERSION        p1 = 1: ACK then PROTOCOL_VERSION (MAVLink 2.0)
 other  -                               UNSUPPORTED
 =====  ==============================  ============================================================
 
@@ -37,7 +45,8 @@ no MAV_RESULT_INVALID); an optional one that is NaN takes its default (the MAV_C
 MAVSDK sends NaN for the parameters it does not use, e.g. ARM_DISARM's param2). Also: SET_MODE
 (acked as DO_SET_MODE, as ArduPilot does), SET_POSITION_TARGET_GLOBAL_INT / _LOCAL_NED (GUIDED
 goals; no ACK exists, so a refusal is a STATUSTEXT and the previous goal is kept),
-MANUAL_CONTROL, PARAM_*, HEARTBEAT (GCS liveness),
+MANUAL_CONTROL, PARAM_*, HEARTBEAT (GCS liveness), REQUEST_DATA_STREAM (ArduPilot's stream groups
+onto this peer's message intervals: ``streams.DATA_STREAM_MESSAGES``; no ACK, as ArduPilot),
 MISSION_SET_CURRENT (answered with a MISSION_CURRENT broadcast, or a STATUSTEXT if the item does
 not exist). The mission transfer messages (MISSION_COUNT, _ITEM(_INT), _REQUEST(_INT),
 _REQUEST_LIST, _ACK, _CLEAR_ALL) never get here: the service routes them to
@@ -59,6 +68,7 @@ from autopilot.service.commander import ACCEPTED_ENCODINGS, ARM_FORCE_MAGIC, Mod
 from autopilot.service.mavlink_peer import AUTOPILOT_COMPONENT_ID
 from autopilot.service.params import ParamProtocol
 from autopilot.service.ratelimit import RateLimitedLog
+from autopilot.service.telemetry import protocol_version_message
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +119,14 @@ class VehicleControl(Protocol):
     def mission_current(self) -> mavlink.MAVLink_message:
         """MISSION_CURRENT as it is now."""
     def return_to_launch(self) -> Outcome: ...
+    def surface(self) -> Outcome:
+        """NAV_LAND: ArduSub's surfacing (mode SURFACE)."""
+    def pause_continue(self, *, pause: bool) -> Outcome: ...
+    def change_speed(self, speed_m_s: float) -> Outcome:
+        """DO_CHANGE_SPEED param2: -1 no change, -2 the default, else the new cruise speed."""
+    def power_action(self, action: str) -> Outcome:
+        """PREFLIGHT_REBOOT_SHUTDOWN: "reboot" or "shutdown", after the ACK has gone out."""
+    def request_data_stream(self, peer: object, stream_id: int, rate_hz: int, start: bool) -> None: ...
 
 
 @dataclass
@@ -146,6 +164,7 @@ class GcsProtocol:
             mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._param,
             mavlink.MAVLINK_MSG_ID_PARAM_SET: self._param,
             mavlink.MAVLINK_MSG_ID_MISSION_SET_CURRENT: self._mission_set_current,
+            mavlink.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: self._request_data_stream,
         }
         self._commands = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
@@ -157,6 +176,11 @@ class GcsProtocol:
             mavlink.MAV_CMD_MISSION_START: self._cmd_mission_start,
             mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self._cmd_set_mission_current,
             mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_return_to_launch,
+            mavlink.MAV_CMD_NAV_LAND: self._cmd_land,
+            mavlink.MAV_CMD_DO_PAUSE_CONTINUE: self._cmd_pause_continue,
+            mavlink.MAV_CMD_DO_CHANGE_SPEED: self._cmd_change_speed,
+            mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot_shutdown,
+            mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
         }
 
     # --- entry ----------------------------------------------------------------------------------
@@ -204,6 +228,12 @@ class GcsProtocol:
             out.texts.append((SEV_WARNING, f"Set current refused: {problem}"))
             return
         out.broadcast.append(self._vehicle.mission_current())  # the spec's answer (MAVSDK waits for it)
+
+    def _request_data_stream(self, msg, peer, out: Replies) -> None:
+        # No ACK exists for it (ArduPilot sends none either); a bad stream id is only logged.
+        if not self._vehicle.request_data_stream(peer, int(msg.req_stream_id), int(msg.req_message_rate),
+                                                 bool(msg.start_stop)):
+            self._ratelog(logging.INFO, "datastream", "REQUEST_DATA_STREAM: unknown stream %d", msg.req_stream_id)
 
     def _set_mode_msg(self, msg, peer, out: Replies) -> None:
         if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -278,7 +308,9 @@ class GcsProtocol:
         result, text, extra = handler(params, frame, peer)
         out.to_sender.append(self._ack(msg, command, result))
         out.to_sender.extend(extra)
-        if text:
+        if isinstance(text, tuple):  # (severity, text): a handler that words its own severity
+            out.texts.append(text)
+        elif text:
             out.texts.append((SEV_INFO if result == ACCEPTED else SEV_WARNING, text))
 
     def _ack(self, msg, command: int, result: int) -> mavlink.MAVLink_message:
@@ -297,7 +329,8 @@ class GcsProtocol:
             outcome = self._vehicle.arm(force=_finite(p[1]) and p[1] == ARM_FORCE_MAGIC)
         else:
             outcome = self._vehicle.disarm()
-        return outcome.result, outcome.text, []
+        text = (outcome.severity, outcome.text) if outcome.text and outcome.severity is not None else outcome.text
+        return outcome.result, text, []
 
     def _cmd_set_mode(self, p, frame, peer) -> CommandResult:
         if not _finite(p[0], p[1]) or not _is_int(p[0]):
@@ -335,6 +368,46 @@ class GcsProtocol:
     def _cmd_return_to_launch(self, p, frame, peer) -> CommandResult:
         outcome = self._vehicle.return_to_launch()
         return outcome.result, outcome.text, []
+
+    def _cmd_land(self, p, frame, peer) -> CommandResult:
+        # ArduSub maps NAV_LAND to SURFACE (a submarine lands at the surface); its position
+        # parameters are ignored there too.
+        outcome = self._vehicle.surface()
+        return outcome.result, outcome.text, []
+
+    def _cmd_pause_continue(self, p, frame, peer) -> CommandResult:
+        if not _finite(p[0]) or p[0] not in (0.0, 1.0):
+            return DENIED, f"DO_PAUSE_CONTINUE: param1 must be 0 (pause) or 1 (continue), got {p[0]}", []
+        outcome = self._vehicle.pause_continue(pause=p[0] == 0.0)
+        return outcome.result, outcome.text, []
+
+    def _cmd_change_speed(self, p, frame, peer) -> CommandResult:
+        # param1 speed type (air/ground/climb/descent): through the water is the only speed this
+        # vehicle controls, so types 0 and 1 both set it; climb and descent rates are refused.
+        speed_type = p[0] if _finite(p[0]) else 0.0
+        if speed_type not in (0.0, 1.0):
+            return DENIED, f"DO_CHANGE_SPEED: speed type {speed_type:g} unsupported (0 or 1: speed through water)", []
+        if not _finite(p[1]):
+            return DENIED, "DO_CHANGE_SPEED: param2 (speed) must be finite", []
+        outcome = self._vehicle.change_speed(float(p[1]))
+        return outcome.result, outcome.text, []
+
+    def _cmd_reboot_shutdown(self, p, frame, peer) -> CommandResult:
+        # param1 (the autopilot): 0 nothing, 1 reboot, 2 shutdown, 3 reboot into the bootloader
+        # (no bootloader here). param2.. (onboard computer, camera) are not ours: ignored.
+        action = {1.0: "reboot", 2.0: "shutdown"}.get(p[0]) if _finite(p[0]) else None
+        if p[0] == 0.0:
+            return ACCEPTED, None, []
+        if action is None:
+            return DENIED, f"PREFLIGHT_REBOOT_SHUTDOWN: param1 must be 0, 1 (reboot) or 2 (shutdown), got {p[0]}", []
+        outcome = self._vehicle.power_action(action)
+        return outcome.result, outcome.text, []
+
+    def _cmd_protocol_version(self, p, frame, peer) -> CommandResult:
+        # MAVLink version handshake: ACK, then PROTOCOL_VERSION in MAVLink 2 framing.
+        if p[0] != 1.0:
+            return DENIED, None, []
+        return ACCEPTED, None, [protocol_version_message()]
 
     def _requested(self, msg_id: float) -> CommandResult:
         if not _is_int(msg_id) or not 0 <= msg_id < 2**24:

@@ -94,6 +94,8 @@ from telemetry.publisher import TelemetryConnectError, TelemetryPublisher
 log = logging.getLogger(__name__)
 
 TICK_S = 0.01
+POWER_ACTION_DELAY_S = 0.3
+EXIT_REBOOT = 75  # main()'s status for "start me again": the CLI re-executes itself (autopilot/__main__.py)  # wall time between a reboot/shutdown ACK and the act (lets the ACK out)
 TLOG_FLUSH_S = 1.0
 GPS_FRESH_S = 1.0  # simulation time
 SONAR_FRESH_S = 5.0  # simulation time
@@ -231,6 +233,9 @@ class AutopilotService:
         self._sim_addr: Address = (config.sim.ip, config.sim.port)
         self._links: list[GcsLink] = []
         self._last_tick_s: float | None = None  # for measuring the loop's own stalls
+        self._stop_event: asyncio.Event | None = None
+        # "reboot" / "shutdown" asked by PREFLIGHT_REBOOT_SHUTDOWN; main() acts on it after run().
+        self.power_request: str | None = None
         self._param_rr = 0  # round-robin start over the peers sending a parameter list
         self._serve_rr = 0  # round-robin start over the peers with queued requests
         self._serve_scheduled = False  # a _serve_requests pass is due in the next loop iteration
@@ -293,6 +298,7 @@ class AutopilotService:
             f" secure={secure}" if secure else "")
 
     async def run(self, stop: asyncio.Event) -> None:
+        self._stop_event = stop  # PREFLIGHT_REBOOT_SHUTDOWN ends the run through it
         await self.start()
         try:
             while not stop.is_set():
@@ -822,8 +828,8 @@ class AutopilotService:
             for msg_id in peer.streams.due(now):
                 if msg_id not in cache:
                     cache[msg_id] = self._build(msg_id, wall)
-                msg = cache[msg_id]
-                if msg is not None:
+                built = cache[msg_id]
+                for msg in built if isinstance(built, list) else (() if built is None else (built,)):
                     self._send_gcs(peer, msg)
 
     def _send_param_lists(self) -> None:
@@ -842,7 +848,8 @@ class AutopilotService:
                 self._send_gcs(peer, self._param_protocol.param_value(index))
                 budget -= 1
 
-    def _build(self, msg_id: int, wall_s: float) -> mavlink.MAVLink_message | None:
+    def _build(self, msg_id: int, wall_s: float) -> mavlink.MAVLink_message | list[mavlink.MAVLink_message] | None:
+        # A list for NAMED_VALUE_FLOAT (one message per name); None if not available yet.
         if msg_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
             return telemetry.system_time(self.state, self.map, wall_time_s=wall_s)
         builder = telemetry.BUILDERS.get(msg_id)
@@ -1017,6 +1024,7 @@ class AutopilotService:
         return outcome
 
     def disarm(self) -> Outcome:
+        self.navigator.end_pause()
         return self.commander.disarm()
 
     def set_mode(self, number: float) -> Outcome:
@@ -1024,6 +1032,11 @@ class AutopilotService:
         outcome = self.commander.set_mode(number, lockout="simulator link lost" if self.state.sim_lost else None)
         if outcome.result != ACCEPTED:
             return outcome
+        if outcome.changed:
+            # A pause and a commanded speed belong to the mode they were given in (ArduPilot:
+            # DO_CHANGE_SPEED lasts until the mode changes).
+            self.navigator.end_pause()
+            self.navigator.set_speed_override(None)
         if outcome.changed and before is Mode.GUIDED:
             self.navigator.clear_goal()
         if self.commander.mode is Mode.AUTO:
@@ -1117,6 +1130,51 @@ class AutopilotService:
             self.state.gcs_lost = False
             self._text(mavlink.MAV_SEVERITY_NOTICE, "GCS link regained")
 
+    def surface(self) -> Outcome:
+        outcome = self.set_mode(Mode.SURFACE)
+        if outcome.result == ACCEPTED:
+            return replace(outcome, text="Surfacing (NAV_LAND: ArduSub's SURFACE)")
+        return outcome
+
+    def pause_continue(self, *, pause: bool) -> Outcome:
+        word = "Pause" if pause else "Continue"
+        mode = self.commander.mode
+        if mode not in (Mode.GUIDED, Mode.AUTO):
+            return Outcome(mavlink.MAV_RESULT_DENIED, f"{word} refused: only in GUIDED or AUTO (mode {mode.name})")
+        if self.navigator.paused == pause:
+            return Outcome(ACCEPTED)  # already so: idempotent, as arming when armed
+        self.navigator.set_paused(pause)
+        self._after_decision()
+        text = "Paused: holding at the commanded depth" if pause else f"Continuing in {mode.name}"
+        return Outcome(ACCEPTED, text, changed=True)
+
+    def change_speed(self, speed_m_s: float) -> Outcome:
+        limit = MISSION_MAX_SPEED_M_S  # a mission's DO_CHANGE_SPEED item has the same range
+        if speed_m_s == -1.0:
+            return Outcome(ACCEPTED)
+        if speed_m_s == -2.0:
+            self.navigator.set_speed_override(None)
+            return Outcome(ACCEPTED, "Speed: back to the route's own", changed=True)
+        if not 0.0 < speed_m_s <= limit:
+            return Outcome(mavlink.MAV_RESULT_DENIED,
+                           f"Speed refused: {speed_m_s:g} m/s is not -1, -2 or in (0, {limit:g}] m/s")
+        self.navigator.set_speed_override(speed_m_s)
+        return Outcome(ACCEPTED, f"Speed {speed_m_s:g} m/s", changed=True)
+
+    def power_action(self, action: str) -> Outcome:
+        if self.commander.armed:
+            return Outcome(mavlink.MAV_RESULT_FAILED, f"{action.capitalize()} refused: disarm first")
+        if self._stop_event is None:
+            return Outcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, f"{action.capitalize()} refused: not running")
+        self.power_request = action
+        # After the ACK and the text have gone out (they are sent when this handler returns).
+        asyncio.get_running_loop().call_later(POWER_ACTION_DELAY_S, self._stop_event.set)
+        return Outcome(ACCEPTED, "Rebooting" if action == "reboot" else "Shutting down", changed=True)
+
+    def request_data_stream(self, peer: object, stream_id: int, rate_hz: int, start: bool) -> bool:
+        assert isinstance(peer, GcsPeer)
+        return peer.streams.request_data_stream(stream_id, rate_hz, start, self._now())
+
     def build_message(self, msg_id: int) -> mavlink.MAVLink_message | None | str:
         if msg_id != mavlink.MAVLINK_MSG_ID_SYSTEM_TIME and msg_id not in telemetry.BUILDERS:
             return f"message {msg_id} is not provided"
@@ -1131,8 +1189,11 @@ class AutopilotService:
 _MISSION_STATE_WORDS = {1: "none", 2: "not_started", 3: "active", 4: "paused", 5: "complete"}
 
 
-def main(config: ServiceConfig) -> int:
-    """Run the autopilot until SIGINT/SIGTERM; returns the exit status."""
+def main(config: ServiceConfig, *, bound_links: list[tuple[LinkUrl, bool]] | None = None) -> int:
+    """Run the autopilot until SIGINT/SIGTERM or PREFLIGHT_REBOOT_SHUTDOWN; returns the exit
+    status, EXIT_REBOOT for a reboot (the caller starts the process again). ``bound_links``, if
+    given, receives (url, secure) of every ground-station link as bound (port 0 resolved), so a
+    rebooted process listens where ground stations already send."""
     import signal
 
     from mission.bathymetry import MapError
@@ -1156,6 +1217,9 @@ def main(config: ServiceConfig) -> int:
             loop.add_signal_handler(sig, stop.set)
         service = AutopilotService(config, bathymetry, zenoh_pub=zenoh_pub)
         await service.run(stop)
+        if bound_links is not None:
+            bound_links[:] = [(link.url, link.secure) for link in service._links]
+        return service.power_request
 
     try:
         zenoh_pub = TelemetryPublisher.open(config.zenoh, system_id=config.sysid, role="autopilot")
@@ -1163,7 +1227,7 @@ def main(config: ServiceConfig) -> int:
         log.error("%s", exc)
         return 1
     try:
-        asyncio.run(run())
+        power_request = asyncio.run(run())
     except OSError as exc:  # e.g. a port in use
         log.error("%s", exc)
         return 1
@@ -1172,6 +1236,11 @@ def main(config: ServiceConfig) -> int:
         return 2
     finally:
         zenoh_pub.close()
+    if power_request == "reboot":
+        log.warning("rebooting (PREFLIGHT_REBOOT_SHUTDOWN)")
+        return EXIT_REBOOT
+    if power_request == "shutdown":
+        log.warning("shut down (PREFLIGHT_REBOOT_SHUTDOWN)")
     return 0
 
 

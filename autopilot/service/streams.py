@@ -38,9 +38,34 @@ DEFAULT_INTERVALS_S: dict[int, float | None] = {
     mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE: 0.5,
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 5.0,
+    # The navigation state by name (spread, ESS, NIS, seafloor, map depth): telemetry.NAMED_VALUES.
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 1.0,
     # Requestable (MAV_CMD_REQUEST_MESSAGE) and streamable on request, off by default.
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: None,
 }
+
+# REQUEST_DATA_STREAM (MAVProxy, Mission Planner): ArduPilot's stream groups (its SRn_* parameters,
+# GCS_Common's stream tables) mapped onto the messages this vehicle has. MAV_DATA_STREAM_ALL (0)
+# is every group; RC_CHANNELS and RAW_CONTROLLER have nothing here.
+DATA_STREAM_MESSAGES: dict[int, tuple[int, ...]] = {
+    mavlink.MAV_DATA_STREAM_RAW_SENSORS: (mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE,),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+        mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT),
+    mavlink.MAV_DATA_STREAM_RC_CHANNELS: (),
+    mavlink.MAV_DATA_STREAM_RAW_CONTROLLER: (),
+    mavlink.MAV_DATA_STREAM_POSITION: (
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED_COV),
+    mavlink.MAV_DATA_STREAM_EXTRA1: (mavlink.MAVLINK_MSG_ID_ATTITUDE,),
+    mavlink.MAV_DATA_STREAM_EXTRA2: (mavlink.MAVLINK_MSG_ID_VFR_HUD,),
+    mavlink.MAV_DATA_STREAM_EXTRA3: (
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+        mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS, mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT),
+}
+DATA_STREAM_MESSAGES[mavlink.MAV_DATA_STREAM_ALL] = tuple(
+    m for ids in DATA_STREAM_MESSAGES.values() for m in ids)
+MAX_DATA_STREAM_RATE_HZ = 50  # ArduPilot caps SRn_ rates at 50 Hz too
 
 
 class StreamScheduler:
@@ -76,6 +101,20 @@ class StreamScheduler:
             return f"interval {interval_us:g} us is neither > 0, 0 (default) nor -1 (off)"
         self._next_s[msg_id] = now_s
         return None
+
+    def request_data_stream(self, stream_id: int, rate_hz: int, start: bool, now_s: float) -> bool:
+        """REQUEST_DATA_STREAM: every message of the group at ``rate_hz`` (capped at
+        MAX_DATA_STREAM_RATE_HZ), or off when ``start`` is false or the rate 0 (as ArduPilot);
+        False for an unknown stream id."""
+        ids = DATA_STREAM_MESSAGES.get(stream_id)
+        if ids is None:
+            return False
+        on = start and rate_hz > 0
+        interval_us = 1e6 / min(rate_hz, MAX_DATA_STREAM_RATE_HZ) if on else -1.0
+        for msg_id in ids:
+            if msg_id in self._defaults:
+                self.set_interval_us(msg_id, interval_us, now_s)
+        return True
 
     def due(self, now_s: float) -> list[int]:
         """Message ids due now, in table order; each is rescheduled one interval later."""

@@ -33,6 +33,7 @@ Frames and conventions:
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -216,7 +217,11 @@ def sensor_bits(state: VehicleState) -> tuple[int, int, int]:
         ):
             if ok:
                 healthy |= bits
-    return SENSORS_PRESENT, enabled, healthy & SENSORS_PRESENT
+    # GEOFENCE is healthy while no fence is breached (ArduPilot's AP_Fence health): with no fence
+    # it is neither present nor enabled but healthy, as ArduPilot reports it; MAVProxy, which reads
+    # the bit for ArduPilot vehicles, says "fence breach" when it is not.
+    healthy = (healthy & SENSORS_PRESENT) | _S.MAV_SYS_STATUS_GEOFENCE
+    return SENSORS_PRESENT, enabled, healthy
 
 
 def sys_status(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_message:
@@ -493,7 +498,82 @@ def home_position(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_
     )
 
 
-Builder = Callable[[VehicleState, BathymetryMap], "mavlink.MAVLink_message | None"]
+# --- PROTOCOL_VERSION (300) ----------------------------------------------------------------------
+class ProtocolVersionMessage(mavlink.MAVLink_message):
+    """PROTOCOL_VERSION, the answer to MAV_CMD_REQUEST_PROTOCOL_VERSION (the MAVLink version
+    handshake). pymavlink 2.4.50's dialects lack it (it is in minimal.xml of later releases), so
+    it is defined here with the wire layout of the MAVLink definition (id 300, CRC extra 217:
+    uint16 version, min_version, max_version, uint8[8] spec_version_hash, library_version_hash)
+    and registered with the dialect, so that our own parsers (tlog readers, tests) decode it."""
+
+    id = 300
+    msgname = "PROTOCOL_VERSION"
+    fieldnames = ["version", "min_version", "max_version", "spec_version_hash", "library_version_hash"]
+    ordered_fieldnames = fieldnames
+    fieldtypes = ["uint16_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: dict = {}
+    fieldenums_by_name: dict = {}
+    fieldunits_by_name: dict = {}
+    native_format = bytearray(b"<HHHBB")
+    orders = [0, 1, 2, 3, 4]
+    lengths = [1, 1, 1, 8, 8]
+    array_lengths = [0, 0, 0, 8, 8]
+    crc_extra = 217
+    unpacker = struct.Struct("<HHH8B8B")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, version: int, min_version: int, max_version: int, spec_version_hash, library_version_hash) -> None:
+        mavlink.MAVLink_message.__init__(self, ProtocolVersionMessage.id, ProtocolVersionMessage.msgname)
+        self._fieldnames = ProtocolVersionMessage.fieldnames
+        self._instance_field = None
+        self._instance_offset = -1
+        self.version = version
+        self.min_version = min_version
+        self.max_version = max_version
+        self.spec_version_hash = list(spec_version_hash)
+        self.library_version_hash = list(library_version_hash)
+
+    def pack(self, mav, force_mavlink1: bool = False) -> bytes:
+        payload = self.unpacker.pack(self.version, self.min_version, self.max_version,
+                                     *self.spec_version_hash, *self.library_version_hash)
+        return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
+
+
+mavlink.mavlink_map.setdefault(ProtocolVersionMessage.id, ProtocolVersionMessage)
+
+
+def protocol_version_message() -> ProtocolVersionMessage:
+    """MAVLink 2 (200) spoken, MAVLink 1 (100) understood; no definition hashes (zeros, which the
+    spec allows when they are unknown)."""
+    return ProtocolVersionMessage(200, 100, 200, bytes(8), bytes(8))
+
+
+# --- NAMED_VALUE_FLOAT: the navigation state, for a GCS to plot ---------------------------------------
+# Names (10 characters at most) and what they are; ArduSub sends NAMED_VALUE_FLOAT for its own
+# extra values the same way (QGroundControl and MAVProxy graph them by name).
+NAMED_VALUES = {
+    "NAV_SPREAD": "the filter's 2-sigma horizontal spread, m",
+    "NAV_ESS": "effective sample size, fraction of the particles",
+    "NAV_NIS": "window mean of the normalised innovation squared (NaN until enough pings)",
+    "SEAFLOOR": "measured seafloor depth (vehicle depth + sonar range), m; NaN without a return",
+    "MAP_DEPTH": "the map's depth under the estimate, m; NaN off the map",
+}
+
+
+def named_values(state: VehicleState, bathy: BathymetryMap) -> list[mavlink.MAVLink_message]:
+    est = state.estimate
+    if est is None:
+        return []
+    seafloor = state.depth_m + state.sonar_range_m if math.isfinite(state.sonar_range_m) else math.nan
+    map_depth = float(bathy.depth_at(est.east_m, est.north_m))
+    values = (("NAV_SPREAD", est.spread_m), ("NAV_ESS", est.ess_fraction), ("NAV_NIS", est.nis_mean),
+              ("SEAFLOOR", seafloor), ("MAP_DEPTH", map_depth))
+    return [mavlink.MAVLink_named_value_float_message(state.time_boot_ms, name.encode(), float(value))
+            for name, value in values]
+
+
+Builder = Callable[[VehicleState, BathymetryMap], "mavlink.MAVLink_message | list[mavlink.MAVLink_message] | None"]
 
 BUILDERS: dict[int, Builder] = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,
@@ -511,5 +591,6 @@ BUILDERS: dict[int, Builder] = {
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: mission_current,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: home_position,
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: named_values,  # several messages, one per name
 }
 # SYSTEM_TIME needs the wall clock; the service binds it (see service.py).
