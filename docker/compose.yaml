@@ -133,6 +133,8 @@ services:
       - --allow-remote
       - --plot
       - /var/lib/lauv/monitor.png
+      - --map  # the autopilot's: the snapshot's depth shading
+      - toy
     volumes:
       - lauv-state:/var/lib/lauv
     healthcheck:

@@ -414,7 +414,8 @@ def _report(args: argparse.Namespace, config: FlightConfig, bathy: BathymetryMap
         from autopilot import report
 
         report.plot_run(bathy, _Route(route_array(flight), flight.planner or "?"), result,
-                        out / f"run_{name}.png", f"{name} (SITL, seed {args.seed})")
+                        out / f"run_{name}.png", f"{name} (SITL, seed {args.seed})",
+                        mission_waypoints=flight.mission_waypoints_en_m)
     print(
         f"{name}: {row['planner']} route, {row['arrived_by']}; rmse {row['rmse_m']:.2f} m "
         f"(CRLB {row['crlb_rmse_m']:.2f} m), final error {row['final_error_m']:.2f} m, max {row['max_error_m']:.2f} m, "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,3 +116,62 @@ def test_grounding_is_decided_against_the_world(tmp_path):
     traj = read_trajectories(write_tlog(tmp_path / "g.tlog", msgs), TOY)
     assert not evaluate(traj, TOY, until_s=None).grounded
     assert evaluate(traj, TOY, until_s=None, world=world).grounded
+
+
+# --- the report lauv-sitl writes (results.md and the figure), from a tlog, no processes --------
+def estimate_message(time_us: int, east: float, north: float):
+    lat, lon = (float(x) for x in TOY.to_geodetic(east, north))
+    return mavlink.MAVLink_global_position_int_message(time_us // 1000, round(lat * 1e7), round(lon * 1e7),
+                                                       -20_000, -20_000, 0, 0, 0, 0)
+
+
+def test_sitl_report_of_a_mission_flight(tmp_path, monkeypatch, capsys):
+    """A one-seed SITL report: results.md prints values alone (no "±"), and the figure marks and
+    numbers the mission's waypoints over the map's depth, with start and goal in the legend."""
+    import argparse
+
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    matplotlib.use("Agg")
+    from autopilot import report
+    from mission.flight_profile import profile_for
+    from mission.mission_files import read_mission_file
+    from sitl import __main__ as sitl_main
+    from sitl.mission import FlightConfig, FlightLog, mission_waypoints_en_m
+
+    mission_file = Path(__file__).resolve().parents[1] / "examples" / "toy-mission.plan"
+    plan = read_mission_file(mission_file).plan
+    track = straight_track(300)
+    msgs = [truth_message(t, e, n, 0.3, 1.5, 0.0) for t, e, n in track]
+    msgs += [estimate_message(t, e + 0.2, n - 0.1) for t, e, n in track[::10]]
+    flight = FlightLog(goal_en_m=track[-1][1:], start_en_m=track[0][1:], goal_time_s=0.0,
+                       arrival_time_s=track[-1][0] / 1e6, arrived_by="mission complete", planner="shortest",
+                       acceptance_radius_m=1.0, route_waypoints_en_m=[track[0][1:], track[-1][1:]],
+                       tlog_path=write_tlog(tmp_path / "m.tlog", msgs), mission_file=mission_file,
+                       mission_items=len(plan), items_reached=list(range(len(plan))), mission_complete=True,
+                       mission_waypoints_en_m=mission_waypoints_en_m(plan, TOY))
+    # Numbered by seq as MISSION_CURRENT counts the items (item 1 changes the speed: no point).
+    assert [seq for seq, _, _ in flight.mission_waypoints_en_m] == [0, 2, 3]
+    seen = {}
+
+    def spy(bathy, route, result, path, title, **kw):
+        fig = report.run_figure(bathy, route, result, title, **kw)
+        ax = fig.axes[0]
+        seen.update(labels=[t.get_text() for t in ax.get_legend().get_texts()], title=ax.get_title(),
+                    numbers=[t.get_text() for t in ax.texts], colorbar=ax.images[0].colorbar.ax.get_ylabel())
+        plt.close(fig)
+
+    monkeypatch.setattr(report, "plot_run", spy)
+    out = tmp_path / "out"
+    args = argparse.Namespace(out=out, mission=mission_file, seed=0, no_figures=False)
+    config = FlightConfig(profile=profile_for(TOY), map_spec="toy", work_dir=tmp_path, mission_file=mission_file)
+    sitl_main._report(args, config, TOY, None, flight, 0.0)
+    capsys.readouterr()
+    table = (out / "results.md").read_text()
+    assert "| sitl-toy-mission | shortest | 1 |" in table and "±" not in table
+    assert seen["colorbar"] == "seafloor depth (m)"
+    assert {"start", "mission waypoint (item seq)", "planned route (shortest planner)"} <= set(seen["labels"])
+    assert any(label.startswith("goal") for label in seen["labels"])
+    assert seen["numbers"] == ["0", "2", "3"]
+    assert "map toy" in seen["title"] and "shortest planner" in seen["title"] and "seed 0" in seen["title"]
