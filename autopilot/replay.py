@@ -61,12 +61,14 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.service import replay_log, sim_link, telemetry, tuning
 from autopilot.service.commander import Mode
 from autopilot.service.navigator import ZERO_COMMAND, Navigator
-from autopilot.service.params import ParamTable
+from autopilot.service.params import STORE_MAX_BYTES as PARAM_FILE_MAX_BYTES, ParamTable, parse_store
 from autopilot.service.sim_link import FrameKind, Received, SimSession
 from autopilot.service.tlog import TlogScan, read_tlog
 from autopilot.service.vehicle_state import VehicleState
 from mission.bathymetry import BathymetryMap, MapError
+from mission.bounded_json import InputLimitError, read_file_bounded
 from mission.maps import load_map
+from mission.param_files import ParamFileError, parse_param_text, parse_param_value
 from mission.statustext import StatustextAssembler
 from mission.vehicle_interface import ActuatorCommand
 
@@ -585,65 +587,39 @@ def format_summary(s: dict) -> list[str]:
 
 
 # --- command line -------------------------------------------------------------------------------
-def _number(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValueError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise ValueError(f"{text!r} is not a finite number")
-    return value
-
-
 def _param_arg(text: str) -> tuple[str, float]:
     name, sep, value = text.partition("=")
     if not sep or not name.strip():
         raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE")
     try:
-        return name.strip().upper(), _number(value.strip())
+        return name.strip().upper(), parse_param_value(value.strip())  # as in a .parm file
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"{text}: {exc}") from None
 
 
 def read_param_file(path: Path) -> dict[str, float]:
-    """A parameter file: JSON (``params.json``'s ``{"params": {...}}`` or a flat object), or text
-    lines ``NAME VALUE`` / ``NAME,VALUE`` / ``NAME=VALUE`` (MAVProxy's ``param save``), or
-    QGroundControl's ``sysid compid NAME VALUE type``; ``#`` starts a comment."""
+    """A parameter file: the autopilot's own ``params.json`` (:func:`autopilot.service.params.
+    parse_store`), or MAVProxy's ``.parm`` / Mission Planner's ``.param`` (``NAME VALUE`` /
+    ``NAME,VALUE`` lines, :mod:`mission.param_files`, the reader ``lauv-mission`` uses)."""
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ReplayError(f"--params {path}: cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
-    if text.lstrip().startswith("{"):
+        data = read_file_bounded(path, max_bytes=PARAM_FILE_MAX_BYTES)
+    except OSError as exc:
+        raise ReplayError(f"--params {path}: cannot read it ({exc.strerror or exc})") from None
+    except InputLimitError as exc:
+        raise ReplayError(f"--params {path}: {exc}") from None
+    if data.lstrip().startswith(b"{"):
         try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ReplayError(f"--params {path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
-        data = data.get("params", data) if isinstance(data, dict) else data
-        if not isinstance(data, dict):
-            raise ReplayError(f"--params {path}: expected an object of NAME: value")
-        out = {}
-        for name, value in data.items():
-            if name == "format" and "params" not in data:
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ReplayError(f"--params {path}: {name}: {value!r} is not a finite number")
-            out[str(name).upper()] = float(value)
-        return out
-    out = {}
-    for lineno, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        fields = line.replace(",", " ").replace("=", " ").replace("\t", " ").split()
-        if len(fields) == 5:  # QGroundControl: sysid compid name value type
-            fields = fields[2:4]
-        if len(fields) != 2:
-            raise ReplayError(f"--params {path}:{lineno}: expected NAME VALUE, got {line!r}")
-        try:
-            out[fields[0].upper()] = _number(fields[1])
+            values = parse_store(data)
         except ValueError as exc:
-            raise ReplayError(f"--params {path}:{lineno}: {fields[0]}: {exc}") from None
-    return out
+            raise ReplayError(f"--params {path}: {exc}") from None
+    else:
+        try:
+            values = {e.name: e.value for e in parse_param_text(data.decode("utf-8", "replace"), source=str(path)).entries}
+        except ParamFileError as exc:
+            lines = str(exc).splitlines()  # one per problem: the first, and how many more
+            more = f" (and {len(lines) - 1} more problems)" if len(lines) > 1 else ""
+            raise ReplayError(f"--params {lines[0]}{more}") from None
+    return {name.upper(): float(value) for name, value in values.items()}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -658,8 +634,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replay with this parameter value instead of the run's (repeatable; e.g. PF_PARTICLES=500, "
                         "PF_SONAR_SIGMA=0.3); it also wins over the run's later changes of it")
     p.add_argument("--params", type=Path, default=None, metavar="FILE",
-                   help="parameter values from a file (params.json, 'NAME VALUE' lines, or QGroundControl's format); "
-                        "--param wins over it")
+                   help="parameter values from a file (the autopilot's params.json, or a MAVProxy .parm / Mission Planner "
+                        ".param: 'NAME VALUE' or 'NAME,VALUE' lines); --param wins over it")
     p.add_argument("--map", default=None, metavar="NAME|FILE",
                    help="the run's map, when its --map path does not resolve from here (it must be the same grid)")
     p.add_argument("--run", type=int, default=1, metavar="N", help="which run of a tlog several were appended to (default 1)")

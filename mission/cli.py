@@ -3,6 +3,8 @@
     lauv-mission --connect udpout://127.0.0.1:PORT upload survey.plan
     lauv-mission --connect udpout://127.0.0.1:PORT download back.waypoints
     lauv-mission --connect udpin://127.0.0.1:14550 monitor --count 10
+    lauv-mission --connect tcp://127.0.0.1:5760 upload survey.plan      # a vehicle's tcpin:// port
+    lauv-mission --connect serial:///dev/ttyUSB0:57600 download back.plan
 
 We are system 255, component 190 (MAV_COMP_ID_MISSIONPLANNER), a MAV_TYPE_GCS with a 1 Hz
 HEARTBEAT. The vehicle is the first system whose component 1 sends a HEARTBEAT (or the one given by
@@ -35,6 +37,8 @@ from typing import IO, Literal
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mission.link_url import SerialUrl
+from mission.mavlink_stream import MavlinkStreamLink, open_link
 from mission.mavlink_udp import LinkUrl, LinkUrlError, MavlinkUdpLink, parse_link_url
 from mission.mission_files import MissionFileError, PlanFile, read_mission_file, write_mission_file
 from mission.mission_items import FRAME_GLOBAL, GeoPosition
@@ -48,6 +52,7 @@ from mission.mission_protocol import (
     Step,
     opaque_id_of,
 )
+from mission.param_files import name_problem, parse_param_value
 from mission.signing import (
     Refusal,
     SigningKeyError,
@@ -75,16 +80,18 @@ MONITOR_PERIOD_S = 0.5  # ~2 Hz refresh
 LINK_LOST_S = 3.0
 WARNING_HOLD_S = 10.0
 ARM_FORCE_MAGIC = 21196
+CONNECT_SCHEMES = ("udpout", "udpin", "tcp", "tcpout", "serial")  # --connect (mission/mavlink_stream.py: the last 3)
 MODES = {"MANUAL": 19, "GUIDED": 4, "AUTO": 3, "SURFACE": 9}  # ArduSub custom modes
 MODE_NAMES = {**{v: k for k, v in MODES.items()}, 0: "STABILIZE", 2: "ALT_HOLD", 16: "POSHOLD"}
 MISSION_STATES = {0: "UNKNOWN", 1: "NO_MISSION", 2: "NOT_STARTED", 3: "ACTIVE", 4: "PAUSED", 5: "COMPLETE"}
 
-Action = Literal["upload", "download", "clear", "arm", "disarm", "mode", "start", "monitor"]
+Action = Literal["upload", "download", "clear", "arm", "disarm", "mode", "start", "monitor", "param"]
+PARAM_ACTIONS = ("list", "get", "set", "save", "load")  # lauv-mission param ... (mission/param_cli.py)
 
 
 @dataclass(frozen=True, kw_only=True)
 class CliConfig:
-    url: LinkUrl
+    url: LinkUrl | SerialUrl
     action: Action
     file: Path | None = None
     mode_name: str | None = None
@@ -97,8 +104,20 @@ class CliConfig:
     duration_s: float | None = None
     log_level: str = "WARNING"
     signing_key: bytes | None = field(default=None, repr=False)  # never printed
+    param_action: str | None = None  # one of PARAM_ACTIONS
+    param_name: str | None = None
+    param_value: float | None = None
 
     def __post_init__(self) -> None:
+        if self.action == "param":
+            if self.param_action not in PARAM_ACTIONS:
+                raise ValueError(f"param needs one of {', '.join(PARAM_ACTIONS)}, got {self.param_action!r}")
+            if self.param_action in ("get", "set") and not self.param_name:
+                raise ValueError(f"param {self.param_action} needs a NAME")
+            if self.param_action == "set" and self.param_value is None:
+                raise ValueError("param set needs a VALUE")
+            if self.param_action in ("save", "load") and self.file is None:
+                raise ValueError(f"param {self.param_action} needs a FILE")
         if self.action in ("upload", "download") and self.file is None:
             raise ValueError(f"{self.action} needs a FILE")
         if self.action == "mode" and self.mode_name not in MODES:
@@ -193,7 +212,8 @@ class NoVehicle(RuntimeError):
 class Session:
     """The ground station on one link: heartbeats, vehicle discovery, waiting loops."""
 
-    def __init__(self, link: MavlinkUdpLink, *, clock: Callable[[], float], target_system: int | None = None,
+    def __init__(self, link: MavlinkUdpLink | MavlinkStreamLink, *, clock: Callable[[], float],
+                 target_system: int | None = None,
                  on_message: Callable[[mavlink.MAVLink_message, float], None] | None = None) -> None:
         self.link = link
         self.clock = clock
@@ -261,7 +281,7 @@ class Session:
                     self.latest = {k: m for k, m in self.latest.items() if m.get_srcSystem() == self.target_system}
                     self.texts.clear()
                     return self.target_system
-        raise NoVehicle(f"no HEARTBEAT from a vehicle (component 1"
+        raise NoVehicle("no HEARTBEAT from a vehicle (component 1"
                         + (f", system {self.target_system}" if self.target_system is not None else "")
                         + f") on {self.link.url} within {timeout_s:g} s")
 
@@ -576,6 +596,10 @@ exit codes:
 files: upload reads QGroundControl .plan or QGC WPL 110 (.waypoints/.txt), recognised by content;
 download writes .plan for a .plan name and QGC WPL otherwise, with the vehicle's home in line 0 /
 plannedHomePosition. WPL line 0 (home) is never uploaded.
+parameters: param list | get NAME | set NAME VALUE | save FILE | load FILE. Files are MAVProxy's
+.parm (NAME VALUE) or Mission Planner's .param (NAME,VALUE), '#' comments; a malformed file is
+exit 2 with FILE:LINE and nothing is sent; load sets only what differs, reports unknown names and
+refused values per line and exits 3 if there were any (4 if a set got no answer).
 modes (ArduSub numbers): MANUAL 19, GUIDED 4, AUTO 3, SURFACE 9."""
 
 
@@ -584,8 +608,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="lauv-mission", description="Upload, download and clear missions, command and monitor a MAVLink vehicle.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--connect", required=True, metavar="URL",
-                   help="udpout://HOST:PORT (send to a vehicle listening there, e.g. the autopilot's udpin port) "
-                        "or udpin://HOST:PORT (listen for a vehicle sending to us; port 0 = any, printed on stderr)")
+                   help="udpout://HOST:PORT (send to a vehicle listening there, e.g. the autopilot's udpin port), "
+                        "udpin://HOST:PORT (listen for a vehicle sending to us; port 0 = any, printed on stderr), "
+                        "tcp://HOST:PORT (connect to a vehicle's TCP port, e.g. the autopilot's tcpin or ArduPilot "
+                        "SITL's 5760) or serial:///dev/DEVICE:BAUD (also ?baud=BAUD; default 57600)")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback addresses")
     p.add_argument("--signing-key", type=Path, metavar="FILE",
                    help="sign with this MAVLink 2 key and accept only frames signed with it: a file of 32 raw bytes, "
@@ -611,7 +637,31 @@ def build_parser() -> argparse.ArgumentParser:
     mon = sub.add_parser("monitor", help="a live one-line status, refreshed at 2 Hz")
     mon.add_argument("--count", type=int, metavar="N", help="stop after N status lines")
     mon.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    par = sub.add_parser("param", help="list, get, set, save or load parameters (.parm / .param files)")
+    psub = par.add_subparsers(dest="param_action", required=True, metavar="PARAM_COMMAND")
+    psub.add_parser("list", help="print NAME VALUE for every parameter, in the vehicle's index order")
+    pget = psub.add_parser("get", help="print one parameter")
+    pget.add_argument("param_name", metavar="NAME", type=str.upper)
+    pset = psub.add_parser("set", help="set one parameter (confirmed by the vehicle's PARAM_VALUE echo)")
+    pset.add_argument("param_name", metavar="NAME", type=str.upper)
+    pset.add_argument("param_value", metavar="VALUE", help="a number (0x... is hexadecimal)")
+    psave = psub.add_parser("save", help="write every parameter to FILE (MAVProxy .parm: NAME VALUE)")
+    psave.add_argument("file", type=Path, metavar="FILE")
+    pload = psub.add_parser("load", help="set every parameter of FILE that differs from the vehicle's value")
+    pload.add_argument("file", type=Path, metavar="FILE")
     return p
+
+
+def _param_args(args: argparse.Namespace) -> dict:
+    """CliConfig fields of ``param ...``; ValueError for a NAME or VALUE no vehicle can take."""
+    if getattr(args, "action", None) != "param":
+        return {}
+    name = getattr(args, "param_name", None)
+    if name is not None and (problem := name_problem(name)):
+        raise ValueError(problem)
+    text = getattr(args, "param_value", None)
+    return {"param_action": args.param_action, "param_name": name,
+            "param_value": parse_param_value(text) if text is not None else None}
 
 
 def parse_config(argv: list[str] | None = None) -> CliConfig:
@@ -624,13 +674,14 @@ def parse_config(argv: list[str] | None = None) -> CliConfig:
         except SigningKeyError as exc:
             parser.error(f"argument --signing-key: {exc}")  # exits 2
     try:
-        url = parse_link_url(args.connect, allow_remote=args.allow_remote)
+        url = parse_link_url(args.connect, schemes=CONNECT_SCHEMES, allow_remote=args.allow_remote)
         return CliConfig(
             url=url, action=args.action, file=getattr(args, "file", None), mode_name=getattr(args, "mode_name", None),
             force=getattr(args, "force", False), target_system=args.target_system,
             heartbeat_timeout_s=args.heartbeat_timeout, command_timeout_s=args.command_timeout,
             command_retries=args.command_retries, count=getattr(args, "count", None),
             duration_s=getattr(args, "duration", None), log_level=args.log_level, signing_key=signing_key,
+            **_param_args(args),
         )
     except (LinkUrlError, ValueError) as exc:
         parser.error(str(exc))  # exits 2
@@ -666,9 +717,17 @@ def main(config: CliConfig, *, out: IO[str] | None = None, err: IO[str] | None =
         plan_file = _load_for_upload(config.file, err)
         if plan_file is None:
             return EXIT_BAD_INPUT
+    param_file = None
+    if config.action == "param":
+        from mission import param_cli  # noqa: PLC0415 - it imports this module
+
+        if config.param_action == "load":  # a bad file is refused before anything is sent
+            param_file = param_cli.load_param_file(config.file, err)
+            if param_file is None:
+                return EXIT_BAD_INPUT
     signing = SigningState(config.signing_key)
     try:
-        link = MavlinkUdpLink(config.url, sysid=GCS_SYSID, compid=MISSIONPLANNER_COMPID, clock=clock, signing=signing)
+        link = open_link(config.url, sysid=GCS_SYSID, compid=MISSIONPLANNER_COMPID, clock=clock, signing=signing)
     except OSError as exc:
         print(f"cannot open {config.url}: {exc.strerror or exc}", file=err)
         return EXIT_ERROR
@@ -704,6 +763,8 @@ def main(config: CliConfig, *, out: IO[str] | None = None, err: IO[str] | None =
             if config.action == "upload":
                 assert plan_file is not None
                 return do_upload(session, config, plan_file, out, err)
+            if config.action == "param":
+                return param_cli.do_param(session, config, param_file, out, err)
             actions = {"download": do_download, "clear": do_clear, "arm": do_arm, "disarm": do_disarm,
                        "mode": do_mode, "start": do_start, "monitor": do_monitor}
             return actions[config.action](session, config, out, err)

@@ -369,9 +369,11 @@ def test_telemetry_packs_and_uses_the_estimate():
                          health=SensorHealth(imu=True, localised=True), sonar_max_cm=20000, pressure_hpa=3000.0)
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     for msg_id, builder in telemetry.BUILDERS.items():
-        msg = builder(state, toy)
-        if msg is not None:
+        built = builder(state, toy)  # a list for NAMED_VALUE_FLOAT
+        for msg in built if isinstance(built, list) else ([] if built is None else [built]):
             msg.pack(mav)  # every field in range
+    names = {m.name: m.value for m in telemetry.named_values(state, toy)}
+    assert names["NAV_SPREAD"] == 1.5 and names["NAV_ESS"] == 0.75 and names["MAP_DEPTH"] == pytest.approx(30.0, abs=6.0)
     gpi = telemetry.global_position_int(state, toy)
     east, north = toy.to_local(gpi.lat / 1e7, gpi.lon / 1e7)
     assert abs(float(east) - 30.0) < 0.02 and abs(float(north) - 20.0) < 0.02

@@ -63,7 +63,9 @@ def test_report_and_goal_reached(two_runs):
     assert row["final_error_m"] < 3.0  # estimate vs truth at arrival
     assert row["max_error_m"] < 5.0
     assert 40.0 < row["path_length_m"] < 90.0
-    assert row["real_time_factor"] > 5.0
+    # Lockstep runs as fast as the two processes can: faster than real time even on a loaded CI
+    # machine (the speed targets themselves are benchmarks/sitl_speed.py's, not a test's).
+    assert row["real_time_factor"] > 1.0
     assert (out / "run_sitl-toy.png").stat().st_size > 10_000
     assert "real-time factor" in proc.stdout
     assert f"logs in {out / 'logs'}" in proc.stderr  # --keep-logs: kept, and said where
