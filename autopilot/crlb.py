@@ -7,7 +7,7 @@ Here it is evaluated along ONE given true track: the Jacobians are taken at the 
 no expectation over tracks is taken (averaging such per-track bounds over tracks gives the
 classical PCRB; Bergman, Ljung & Gustafsson 1999, IEEE Control Systems 19(3), evaluate the same
 bound for terrain navigation). The result, :class:`CrlbTrack`, is what a particle filter's
-per-run error (``rmse_m`` of :mod:`autopilot.closed_loop`) can be set against.
+per-run error (``rmse_m`` of :mod:`experiments.closed_loop`) can be set against.
 
 The model is the filter's own (:mod:`autopilot.localizer`): state x = (east_m, north_m,
 theta_rad, u_m_s, v_m_s), theta from east counter-clockwise, u/v body surge/sway, and the
@@ -177,7 +177,7 @@ class CrlbTrack:
     def rmse_m(self) -> float:
         """sqrt(mean over all K samples of trace): the bound on a filter's position RMSE.
 
-        autopilot.closed_loop's ``rmse_m`` averages over samples 1..K-1 (not the fix at 0); over
+        experiments.closed_loop's ``rmse_m`` averages over samples 1..K-1 (not the fix at 0); over
         a run of many samples the difference is negligible.
         """
         return float(math.sqrt(np.mean(np.square(self.position_sigma_m))))

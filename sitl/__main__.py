@@ -9,8 +9,14 @@ sample time, calibration, cruise speed, sonar range, the simulated world's error
 and the time budget come from the map's flight profile (:mod:`mission.flight_profile`).
 
 Exit status: 0 the goal was reached (the truth came within the profile's goal radius without
-grounding); 3 it was not, or the autopilot refused it (one line on stderr says why); 2 bad
-arguments (before anything starts); 1 a process or link failure.
+grounding, and the autopilot did not report it missed; a mission must also be complete); 3 it was
+not (the time limit, grounding, "Goal missed", a mission paused or not complete), or the
+autopilot refused the goal or the mission (one line on stderr says why); 2 bad arguments, found
+before anything starts (a start, goal or mission item off the map or too shallow: missions are
+checked with the autopilot's own validator, :func:`mission.mission_items.validate_items`); 1 a
+process or link failure (a child that died says so); 130 interrupted (Ctrl-C), 143 SIGTERM. The
+temporary folder of the logs is removed whatever the outcome, unless ``--keep-logs`` (then the
+last line says where they are).
 """
 
 from __future__ import annotations
@@ -20,9 +26,12 @@ import dataclasses
 import logging
 import math
 import shutil
+import signal
 import sys
 import time
 from collections.abc import Sequence
+
+import numpy as np
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +41,8 @@ from mission.cli_types import finite as _finite, int_in as _int_in, non_negative
 from mission.cli_types import plain_help
 from mission.flight_profile import FlightProfile, profile_for
 from mission.maps import load_map
+from mission.mission_files import MissionFileError, read_mission_file
+from mission.mission_items import VehicleLimits, validate_items
 from mission.signing import PASSPHRASE_PREFIX, SigningKeyError, load_key_file
 from sim_vehicle.__main__ import _dt_usec as _sim_dt_usec  # lauv-sim's own rule for --dt
 from sim_vehicle.dynamics import LauvParams
@@ -67,7 +78,7 @@ class UsageError(ValueError):
 
 @dataclass(frozen=True)
 class _Route:
-    """What autopilot.report.plot_run reads of a PlannedRoute."""
+    """What experiments.report.plot_run reads of a PlannedRoute."""
 
     waypoints_en_m: object
     planner: str
@@ -180,14 +191,42 @@ def _position(args: argparse.Namespace, what: str) -> tuple[tuple[float, float] 
     return en, ll
 
 
+def _metres(value: float) -> str:
+    return f"{value:.1f}" if abs(value) < 1e9 else f"{value:.3g}"  # 1e308 in one short word
+
+
 def _check_on_map(bathy: BathymetryMap, what: str, en: tuple[float, float], given_as: str) -> None:
     e0, e1, n0, n1 = bathy.extent_m
-    where = f"({en[0]:.1f}, {en[1]:.1f}) m"
+    where = f"({_metres(en[0])}, {_metres(en[1])}) m"
     if not (math.isfinite(en[0]) and math.isfinite(en[1]) and e0 <= en[0] <= e1 and n0 <= en[1] <= n1):
         raise UsageError(f"the {what} {where} ({given_as}) is off map {bathy.name} "
                          f"(east {e0:g}..{e1:g} m, north {n0:g}..{n1:g} m)")
     if not math.isfinite(float(bathy.depth_at(*en))):
         raise UsageError(f"the {what} {where} ({given_as}) is over land or no data on map {bathy.name}")
+
+
+def mission_limits(bathy: BathymetryMap) -> VehicleLimits:
+    """The limits the autopilot validates an upload with on this map (its _mission_validator)
+    at its default PLN_CLEARANCE (every lauv-sitl flight starts from a fresh state directory)."""
+    from autopilot.service.service import MISSION_MAX_DEPTH_M, MISSION_MAX_ITEMS, MISSION_MAX_SPEED_M_S
+
+    clearance = next(s for s in param_specs(bathy) if s.name == "PLN_CLEARANCE").default
+    return VehicleLimits(max_depth_m=MISSION_MAX_DEPTH_M, clearance_m=float(clearance),
+                         max_items=MISSION_MAX_ITEMS, max_speed_m_s=MISSION_MAX_SPEED_M_S)
+
+
+def _check_mission(path: Path, bathy: BathymetryMap) -> None:
+    """The mission file reads, has items, and the autopilot would accept it (its own
+    validator, so the verdict and its reason are the vehicle's); UsageError if not."""
+    try:
+        plan = read_mission_file(path).plan
+    except MissionFileError as exc:  # unreadable, a directory, binary, malformed: names the line
+        raise UsageError(f"--mission: {exc}") from None
+    if len(plan) == 0:
+        raise UsageError(f"--mission: {path}: the mission has no items")
+    verdict = validate_items(plan.wire_items, bathy, mission_limits(bathy))
+    if not verdict.accepted:
+        raise UsageError(f"--mission: {path}: the autopilot would refuse it on map {bathy.name}: {verdict}")
 
 
 def config_from_args(args: argparse.Namespace, bathy: BathymetryMap, *, work_dir: Path,
@@ -201,7 +240,7 @@ def config_from_args(args: argparse.Namespace, bathy: BathymetryMap, *, work_dir
             raise UsageError("give --mission or a goal, not both")
         if args.depth is not None:
             raise UsageError("--depth is the goal's depth: a mission's items carry their own")
-        if not args.mission.is_file():
+        if not args.mission.exists():
             raise UsageError(f"--mission: {args.mission}: no such file")
     if args.particles is not None:
         spec = next(s for s in param_specs(bathy) if s.name == "PF_PARTICLES")
@@ -232,6 +271,8 @@ def config_from_args(args: argparse.Namespace, bathy: BathymetryMap, *, work_dir
     start_how = ("--start-lat/--start-lon" if start_ll is not None else "--start-east/--start-north"
                  if start_en is not None else "lauv-sim's default: give --start-east/--start-north")
     _check_on_map(bathy, "start", flight_start_en_m(config, bathy), start_how)
+    if args.mission is not None:
+        _check_mission(args.mission, bathy)
     if args.mission is None and not args.interactive:
         try:
             goal = flight_goal_en_m(config, bathy)
@@ -246,11 +287,16 @@ def config_from_args(args: argparse.Namespace, bathy: BathymetryMap, *, work_dir
 def _world(config: FlightConfig, bathy: BathymetryMap) -> BathymetryMap | None:
     """The simulated seafloor (as lauv-sim builds it from the same arguments); UsageError if not."""
     try:
-        return simulated_world(simulator_args(config, bathy), bathy)
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge --world-error-m: said below, once
+            world = simulated_world(simulator_args(config, bathy), bathy)
     except MapError as exc:  # before ValueError: a MapError is one
         raise UsageError(f"--world: {exc}") from None
     except ValueError as exc:
         raise UsageError(f"--world-error-m/--world-error-length-m: {exc}") from None
+    if world is not None and config.world_spec is None:
+        if np.isinf(world.depth_m).any():
+            raise UsageError(f"--world-error-m: {config.world_error_sigma_m():g} m overflows the simulated seafloor")
+    return world
 
 
 def _map_sigma_m(config: FlightConfig, bathy: BathymetryMap, world: BathymetryMap | None) -> float:
@@ -325,19 +371,39 @@ def summarise(name: str, bathy: BathymetryMap, flight: FlightLog, result, *, see
 
 
 def not_reached_reason(row: dict, flight: FlightLog) -> str | None:
-    """Why the run does not count as reaching its goal (one line), or None if it does."""
+    """Why the run does not count as reaching its goal (one line), or None if it does: the truth
+    within the goal radius without grounding, the autopilot not having reported the goal missed,
+    and a mission complete."""
+    radius = row["settings"]["goal_radius_m"]
+    what = "mission not complete" if flight.mission_file is not None else "goal not reached"
+    if row["grounded"]:
+        return (f"{what}: the vehicle grounded (its true track went into the simulated seafloor, "
+                "over land or off the map)")
+    missed = [t for _, t in flight.texts if t.startswith("Goal missed")]
+    truth = (f"the truth came within {row['closest_to_goal_m']:.1f} m of the "
+             f"{'last position' if flight.mission_file is not None else 'goal'} ({radius:g} m needed)")
+    if flight.mission_file is not None:
+        if flight.mission_complete and row["reached_goal"]:
+            return None
+        missing = sorted(set(range(flight.mission_items)) - set(flight.items_reached))
+        items = (f"{len(flight.items_reached)}/{flight.mission_items} items reached"
+                 + (f" (not {', '.join(map(str, missing[:10]))}{', ...' if len(missing) > 10 else ''})"
+                    if missing else ""))
+        if flight.mission_complete:  # complete by the autopilot, but the truth was not there
+            return f"{what}: the autopilot reported it complete, but {truth}"
+        paused = [t for _, t in flight.texts if t.startswith("Mission paused")]
+        how = (f"the autopilot paused it: {paused[-1]}" if flight.arrived_by == "mission paused" and paused
+               else f"stopped at the {flight.time_limit_s:.0f} s time limit" if not flight.arrived_by
+               else f"stopped ({flight.arrived_by})")
+        return f"{what}: {items}, {how}"
+    if flight.arrived_by == "autopilot gave up":
+        return f"{what}: the autopilot gave up: {missed[-1] if missed else 'Goal missed'}; {truth}"
     if row["reached_goal"]:
         return None
-    radius = row["settings"]["goal_radius_m"]
-    if row["grounded"]:
-        return ("goal not reached: the vehicle grounded (its true track went into the simulated seafloor, "
-                "over land or off the map)")
     how = {"": f"at the {flight.time_limit_s:.0f} s time limit", "estimate": "where the estimate arrived",
-           "autopilot": "where the autopilot reported the goal reached",
-           "autopilot gave up": "where the autopilot reported the goal missed"}.get(
+           "autopilot": "where the autopilot reported the goal reached"}.get(
         flight.arrived_by, f"({flight.arrived_by})")
-    return (f"goal not reached: the truth came within {row['closest_to_goal_m']:.1f} m of the goal "
-            f"({radius:g} m needed), stopped {how}")
+    return f"{what}: {truth}, stopped {how}"
 
 
 # --- commands -----------------------------------------------------------------------------------
@@ -402,7 +468,7 @@ def _report(args: argparse.Namespace, config: FlightConfig, bathy: BathymetryMap
                            until_s=until_s, compass=config.profile.compass_sigma_deg > 0),
     )
     write_results(out, [row])
-    from autopilot.reproduce import markdown_table
+    from experiments.reproduce import markdown_table
 
     (out / "results.md").write_text(
         "# SITL run (lauv-sim + lauv-autopilot over MAVLink)\n\n" + markdown_table([row])
@@ -411,7 +477,7 @@ def _report(args: argparse.Namespace, config: FlightConfig, bathy: BathymetryMap
         + f"CRLB rmse {row['crlb_rmse_m']:.2f} m.\n"
     )
     if not args.no_figures:
-        from autopilot import report
+        from experiments import report
 
         report.plot_run(bathy, _Route(route_array(flight), flight.planner or "?"), result,
                         out / f"run_{name}.png", f"{name} (SITL, seed {args.seed})",
@@ -457,9 +523,15 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     out: Path = args.out
     keep = args.keep_logs or args.interactive
-    if not args.interactive:
-        out.mkdir(parents=True, exist_ok=True)
-    work = temporary_work_dir(out, keep)
+    try:
+        if not args.interactive:
+            out.mkdir(parents=True, exist_ok=True)
+        work = temporary_work_dir(out, keep)
+    except OSError as exc:
+        where = exc.filename if exc.filename is not None else out
+        why = "exists and is not a directory" if isinstance(exc, FileExistsError) else exc.strerror or exc
+        print(f"lauv-sitl: error: --out: {where}: {why}", file=sys.stderr)
+        return EXIT_USAGE
     config = dataclasses.replace(config, work_dir=work)
     t0 = time.monotonic()
     try:
@@ -471,8 +543,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"lauv-sitl: {exc}", file=sys.stderr)
         return EXIT_NOT_REACHED
     except (RuntimeError, TimeoutError, OSError, ValueError) as exc:
-        print(f"lauv-sitl: {exc}", file=sys.stderr)
+        # The first line says what failed; a child's log tail (a start-up failure) may follow.
+        first, newline, rest = str(exc).partition("\n")
+        hint = "" if keep else " (the logs were removed: --keep-logs keeps them)"
+        print(f"lauv-sitl: {first}{hint}{newline}{rest}".rstrip("\n"), file=sys.stderr)
         return EXIT_FAILURE
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (cli's handler): children and folder go
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"lauv-sitl: {'interrupted' if signum == signal.SIGINT else f'stopped by {signal.Signals(signum).name}'}",
+              file=sys.stderr)
+        return 128 + int(signum)
     finally:
         if keep:
             if not args.interactive:
@@ -481,11 +561,30 @@ def run(args: argparse.Namespace) -> int:
             shutil.rmtree(work, ignore_errors=True)
 
 
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP: unwound like Ctrl-C, so the children are stopped and the folder removed."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stop_on_signal(signum: int, _frame) -> None:
+    raise Stopped(signum)
+
+
 def cli(argv: Sequence[str] | None = None) -> None:
     """Console entry point ``lauv-sitl``."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(stream=sys.stderr, level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
-    sys.exit(run(args))
+    for signum in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(signum, _stop_on_signal)
+    try:
+        code = run(args)
+    except KeyboardInterrupt:  # a second Ctrl-C during the clean-up, or one before the flight
+        code = 128 + signal.SIGINT
+        print("lauv-sitl: interrupted", file=sys.stderr)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ to several peers) are removed by time.
 Beyond the errors (:func:`evaluate`):
 
 - :func:`consistency`: the fraction of LOCAL_POSITION_NED_COV estimates whose true error lies
-  inside their reported 95 % ellipse (``autopilot.closed_loop.inside_ellipse``; ~0.95 for a
+  inside their reported 95 % ellipse (``experiments.closed_loop.inside_ellipse``; ~0.95 for a
   consistent filter), NaN with a warning when the tlog has none;
 - :func:`crlb_rmse_m`: the posterior Cramer-Rao bound (``autopilot.crlb.posterior_crlb``) along
   the flown true track, with the simulator's noise: what the filter's rmse_m can be set against;
@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.closed_loop import inside_ellipse
+from experiments.closed_loop import inside_ellipse
 from autopilot.crlb import CrlbParams, posterior_crlb
 from autopilot.service.tlog import read_tlog
 from mission.bathymetry import BathymetryMap
@@ -143,7 +143,7 @@ def read_trajectories(tlog_path: Path, bathy: BathymetryMap, *, sysid: int = 1) 
 
 @dataclass(frozen=True, kw_only=True)
 class RunResult:
-    """What ``autopilot.report.plot_run`` and the summary need (the LoopResult shape)."""
+    """What ``experiments.report.plot_run`` and the summary need (the LoopResult shape)."""
 
     time_s: np.ndarray
     truth_en_m: np.ndarray  # the full true trajectory (every frame)

@@ -68,7 +68,7 @@ from mission.signing import load_key_file, new_passphrase, write_key_file
 from sim_vehicle import __main__ as sim_cli  # lauv-sim's own defaults, parser and world builder
 from sim_vehicle.world import compass_deviation_rad
 from sitl.gcs_client import GcsClient, GcsTimeout
-from sitl.processes import ChildProcess, start_autopilot, start_sim
+from sitl.processes import ChildError, ChildProcess, start_autopilot, start_sim
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +87,13 @@ _ACCEPTED_RE = re.compile(r"^Goal accepted: (?P<length>[0-9.]+) m ")
 
 class GoalRefusedError(RuntimeError):
     """The autopilot refused the goal (its STATUSTEXT, whole, is the message)."""
+
+
+class MissionRefusedError(GoalRefusedError):
+    """The autopilot refused the mission upload (its "Mission refused" STATUSTEXT, whole)."""
+
+
+REFUSAL_TEXT_WAIT_S = 1.0  # wall: the STATUSTEXT that says why trails the MISSION_ACK
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -406,20 +413,40 @@ def fly(config: FlightConfig, bathy: BathymetryMap) -> FlightLog:
                                        log_path=flight.autopilot_log, ready_timeout_s=config.ready_timeout_s)
         children.append(ap)
         log.info("autopilot ready: %s", ", ".join(ap_ready.gcs_urls))
-        with GcsClient(ap_ready.udpin_port(), target_system=ap_ready.sysid,
-                       signing_key=signing[1] if signing else None) as gcs:
-            try:
-                if plan is not None:
-                    flight.mission_file = config.mission_file
-                    _fly_mission(gcs, config, bathy, flight, plan)
-                else:
-                    _fly_goal(gcs, config, bathy, flight)
-            finally:
-                flight.texts = list(gcs.texts)
+        try:
+            with GcsClient(ap_ready.udpin_port(), target_system=ap_ready.sysid,
+                           signing_key=signing[1] if signing else None) as gcs:
+                try:
+                    if plan is not None:
+                        flight.mission_file = config.mission_file
+                        _fly_mission(gcs, config, bathy, flight, plan)
+                    else:
+                        _fly_goal(gcs, config, bathy, flight)
+                finally:
+                    flight.texts = list(gcs.texts)
+        except (RuntimeError, TimeoutError, OSError, ValueError) as exc:
+            # A child that died is the reason, not the timeout or refusal it caused here.
+            if (dead := _dead_child(children)) is not None:
+                raise ChildError(dead) from exc
+            raise
+        # A crash mid-flight ends the flight as a silence would (no position for 5 s).
+        if (dead := _dead_child(children)) is not None:
+            raise ChildError(dead)
     finally:
         for child in reversed(children):
             child.stop()
     return flight
+
+
+def _dead_child(children: list[ChildProcess]) -> str | None:
+    """One line on the first child that exited by itself (None if all still run)."""
+    for child in children:
+        code = child.proc.poll()
+        if code is not None:
+            how = f"was killed by signal {-code}" if code < 0 else f"exited with status {code}"
+            tail = [line.strip() for line in child.stderr_tail(2000).splitlines() if line.strip()]
+            return f"{child.name} {how} during the flight" + (f"; its log ends: {tail[-1][:300]}" if tail else "")
+    return None
 
 
 def _set_param(gcs: GcsClient, name: str, value: float) -> float:
@@ -587,15 +614,33 @@ def _follow(
         flight.route_waypoints_en_m.append(flight.goal_en_m)
 
 
+def upload_plan(gcs: GcsClient, plan: MissionPlan):
+    """Upload ``plan``; its OperationResult if accepted. MissionRefusedError with the vehicle's
+    own reason (its "Mission refused: MAV_MISSION_... (item N: ...)" STATUSTEXT, waited for a
+    moment: it trails the MISSION_ACK) if refused; RuntimeError if there was no answer."""
+    n_texts = len(gcs.texts)
+    result = gcs.upload_mission(plan, timeout_s=30.0 + 0.5 * len(plan))
+    if result.ok:
+        return result
+    if result.timed_out:
+        raise RuntimeError(f"mission upload: no answer from the autopilot ({result.detail or 'timed out'})")
+    prefix = "Mission refused: "
+    try:
+        why = gcs.wait_text(lambda t: t.startswith(prefix), REFUSAL_TEXT_WAIT_S, since=n_texts)[len(prefix):]
+    except GcsTimeout:
+        why = ""
+    # The vehicle's text names the code already ("MAV_MISSION_INVALID_PARAM5_X (item 1: ...)").
+    reason = (why if why and result.name in why else f"{result.name}: {why}" if why
+              else f"{result.name} (no reason given)")
+    raise MissionRefusedError(f"mission upload refused by the autopilot: {reason}")
+
+
 def _fly_mission(gcs: GcsClient, config: FlightConfig, bathy: BathymetryMap, flight: FlightLog,
                  plan: MissionPlan) -> None:
     from tqdm import tqdm
 
     _prepare(gcs, config, flight)
-    result = gcs.upload_mission(plan, timeout_s=30.0 + 0.5 * len(plan))
-    if not result.ok:
-        raise RuntimeError(f"mission upload refused: {result.name} {result.detail}; "
-                           f"{[t for _, t in gcs.texts if t.startswith('Mission')][-1:]}")
+    result = upload_plan(gcs, plan)
     flight.mission_items = len(plan)
     flight.mission_id = result.opaque_id
     flight.mission_waypoints_en_m = mission_waypoints_en_m(plan, bathy)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from autopilot import reproduce
-from autopilot.closed_loop import LoopSettings, run_closed_loop
+from experiments import reproduce
+from experiments.closed_loop import LoopSettings, run_closed_loop
 from autopilot.core import AutopilotConfig, AutopilotCore, ImuCalibration, terrain_nav_filter_params
 from mission.maps import load_map
 from mission.vehicle_interface import ActuatorCommand, SensorSample

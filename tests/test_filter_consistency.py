@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
-from autopilot.closed_loop import inside_ellipse
+from experiments.closed_loop import inside_ellipse
 from autopilot.localizer import EAST, NORTH, THETA, ParticleFilter, ParticleFilterParams
 from mission.bathymetry import BathymetryMap
 from mission.geodesy import Georeference

@@ -11,7 +11,7 @@ import matplotlib
 import numpy as np
 import pytest
 
-from autopilot import reproduce
+from experiments import reproduce
 from mission.bathymetry import BathymetryMap
 from mission.geodesy import Georeference
 from mission.map_io import save_npz
@@ -141,7 +141,7 @@ def toy_run():
 def test_run_figure_has_a_depth_colorbar_labelled_axes_a_legend_and_a_title(toy_run):
     import matplotlib.pyplot as plt
 
-    from autopilot import report
+    from experiments import report
 
     bathy, route, result = toy_run
     fig = report.run_figure(bathy, route, result, "toy-localization-aware, seed 3")
@@ -166,7 +166,7 @@ def test_run_figure_has_a_depth_colorbar_labelled_axes_a_legend_and_a_title(toy_
 def test_run_figure_marks_and_numbers_the_mission_waypoints(toy_run):
     import matplotlib.pyplot as plt
 
-    from autopilot import report
+    from experiments import report
 
     bathy, route, result = toy_run
     fig = report.run_figure(bathy, route, result, "sitl-toy-mission (SITL, seed 0)",
@@ -186,7 +186,7 @@ def test_run_figure_marks_and_numbers_the_mission_waypoints(toy_run):
 def test_map_and_error_figures_say_what_they_show(toy_run):
     import matplotlib.pyplot as plt
 
-    from autopilot import report
+    from experiments import report
 
     bathy, _, result = toy_run
     fig = report.map_figure(bathy, (15.0, 15.0), (60.0, 25.0))

@@ -134,7 +134,7 @@ def test_sitl_report_of_a_mission_flight(tmp_path, monkeypatch, capsys):
     import matplotlib.pyplot as plt
 
     matplotlib.use("Agg")
-    from autopilot import report
+    from experiments import report
     from mission.flight_profile import profile_for
     from mission.mission_files import read_mission_file
     from sitl import __main__ as sitl_main

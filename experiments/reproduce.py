@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.closed_loop import LoopResult, LoopSettings, run_closed_loop
+from experiments.closed_loop import LoopResult, LoopSettings, run_closed_loop
 from autopilot.core import AutopilotConfig, filter_params_for, planner_params_for, terrain_nav_filter_params
 from autopilot.crlb import CrlbParams, posterior_crlb
 from autopilot.guidance import GuidanceParams
@@ -390,7 +390,7 @@ def run(
         "# Paper reproduction\n\n" + table + f"\n\n{len(jobs)} runs in {wall_s:.1f} s wall time with {workers} worker(s).\n"
     )
     if figures:
-        from autopilot import report
+        from experiments import report
 
         report.write_figures(out_dir, scenarios, routes, by_scenario)
     print(table)
