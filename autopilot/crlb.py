@@ -80,8 +80,8 @@ _SYMMETRISE_EVERY = 64
 class CrlbParams:
     """Noise of the world the track was flown in (not the filter's tuning), as densities.
 
-    A rate sensor given as a per-sample sigma s at sample time dt (e.g. ``sim_vehicle.sensors
-    .ImuNoise``) has density s * sqrt(dt) (its velocity/heading increment per step is dt * s, and
+    A rate sensor given as a per-sample sigma s at sample time dt (e.g. the simulator's Table 1
+    IMU) has density s * sqrt(dt) (its velocity/heading increment per step is dt * s, and
     density * sqrt(dt) = dt * s); a per-sample position jump of sigma p has density p / sqrt(dt).
     """
 

@@ -11,7 +11,7 @@ Everything here acts on the *estimated* pose handed in by the caller; nothing re
 - Arrival: the LAST waypoint of a route is accepted only when the estimate is inside the
   acceptance radius of it, never by passing (a route that "arrived" 66 m from its goal once
   counted as reached). The LAUV is fin-steered and cannot hover: its tightest circle at full yaw
-  command has a radius of 3.2 m at 1.5 m/s and 4.2 m at 1.0 m/s (``sim_vehicle.dynamics``,
+  command has a radius of 3.2 m at 1.5 m/s and 4.2 m at 1.0 m/s (the simulator's 3-DOF LAUV model,
   measured in tests/test_arrival.py), so pursuing a point with a radius smaller than that can orbit
   it for ever. A missed final approach therefore goes around: when the waypoint lies inside the
   vehicle's turning circle (it cannot be hit by turning towards it) or the vehicle has turned a
@@ -58,7 +58,7 @@ class GuidanceParams:
     lookahead_m: float = 6.0
     acceptance_radius_m: float = 2.0
     # Final approach (module docstring). The tightest circle the vehicle flies at cruise speed
-    # under this heading cascade, measured on sim_vehicle.dynamics: 3.05 m at 1.6 m/s, 3.17 m at
+    # under this heading cascade, measured on the simulator's 3-DOF LAUV model: 3.05 m at 1.6 m/s, 3.17 m at
     # 1.5, 3.67 m at 1.2, 4.21 m at 1.0, 7.86 m at 0.5 (fin moment ~ u^2: the fins, not
     # max_yaw_rate_rad_s, limit the turn: 25 deg/s at 1.5 m/s). 4.5 m covers cruise speeds of
     # 1.0-1.6 m/s; a larger value only costs a go-around that was not strictly needed, a smaller

@@ -40,7 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mission.builtin_maps import toy_map  # noqa: E402
 from mission.cli import Session  # noqa: E402
-from mission.mavlink_udp import MavlinkUdpLink, new_parser, parse_datagram, parse_link_url  # noqa: E402
+from mission.hil_codec import new_parser, parse_datagram  # noqa: E402
+from mission.mavlink_udp import MavlinkUdpLink, parse_link_url  # noqa: E402
 from mission.mission_files import write_qgc_plan  # noqa: E402
 from mission.mission_items import GeoPosition, MissionPlan, MissionValidator, VehicleLimits, Waypoint  # noqa: E402
 from mission.mission_protocol import GcsMissionClient, VehicleMissionServer  # noqa: E402

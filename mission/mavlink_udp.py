@@ -12,7 +12,8 @@ Only loopback hosts are accepted unless ``allow_remote``: a ground-station tool 
 reach onto a network by accident. Hosts are IP literals or ``localhost``; no name resolution.
 
 One pymavlink dialect parser per link (MAVLink parsing is stateful); each datagram is parsed as
-a unit (state reset before and after), so a truncated packet cannot swallow the next datagram.
+a unit by :func:`mission.hil_codec.parse_datagram`, the parser the autopilot and the simulator use
+(state reset before and after), so a truncated packet cannot swallow the next datagram.
 Packing advances our sequence number (``msg.pack`` alone does not). Time comes from an injected
 clock so that the callers' timeouts are testable.
 
@@ -31,45 +32,13 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mission.hil_codec import new_parser, parse_datagram  # the one datagram parser (the autopilot's too)
 from mission.link_url import LinkUrl, LinkUrlError, is_loopback_host, parse_link_url
 from mission.signing import SigningState
 
 log = logging.getLogger(__name__)
 
 MAX_DATAGRAM = 65535
-
-
-def new_parser() -> mavlink.MAVLink:
-    mav = mavlink.MAVLink(None)
-    mav.robust_parsing = True  # bad bytes become MAVLink_bad_data, not exceptions
-    return mav
-
-
-def _reset(parser: mavlink.MAVLink) -> None:
-    parser.buf = bytearray()
-    parser.buf_index = 0
-    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
-
-
-def parse_datagram(parser: mavlink.MAVLink, data: bytes) -> tuple[list[mavlink.MAVLink_message], int]:
-    """(well-formed messages, number of bad fragments) of one datagram; never raises."""
-    _reset(parser)
-    try:
-        parsed = parser.parse_buffer(data) or []
-    except Exception:  # pymavlink raises several types on malformed input
-        parsed, errors = [], 1
-    else:
-        errors = 0
-    messages = []
-    for msg in parsed:
-        if isinstance(msg, mavlink.MAVLink_bad_data):
-            errors += 1
-        else:
-            messages.append(msg)
-    if parser.buf_len():
-        errors += 1  # a truncated packet at the end of the datagram
-    _reset(parser)
-    return messages, errors
 
 
 class MavlinkUdpLink:
@@ -149,8 +118,9 @@ class MavlinkUdpLink:
             except OSError as exc:  # ConnectionRefused from an earlier send: nobody listening
                 log.debug("receive: %s", exc)
                 break
-            messages, errors = parse_datagram(self._parser, data)
-            self.rx_errors += errors
+            parsed = parse_datagram(self._parser, data)
+            messages = parsed.messages
+            self.rx_errors += len(parsed.errors)
             if messages and self.url.scheme == "udpin":
                 self.peer = addr  # talk to whoever talks to us (the latest well-formed sender)
             out.extend(messages)

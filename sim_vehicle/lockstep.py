@@ -1,7 +1,7 @@
 """Lockstep SITL as a sans-I/O state machine: frame counters in, sensor datagrams out.
 
 :class:`FrameSimulator` is the simulated vehicle behind the wire: one :meth:`~FrameSimulator.step`
-= one physics step of ``dt`` = one encoded sensor datagram (:mod:`sim_vehicle.hil_codec`).
+= one physics step of ``dt`` = one encoded sensor datagram (:mod:`mission.hil_codec`).
 :class:`LockstepMachine` applies the ArduPilot JSON-backend rule to the frame counter of each
 actuator command (``docs/sitl-protocol.md``):
 
@@ -49,7 +49,7 @@ import numpy as np
 
 from mission.bathymetry import BathymetryMap
 from mission.vehicle_interface import ActuatorCommand, SensorSample
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.dynamics import LauvParams, LauvState
 from sim_vehicle.sensors import DepthSensorParams, GpsParams, ImuNoise, SonarParams
 from sim_vehicle.vehicle import SimulatedLauv

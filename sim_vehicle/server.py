@@ -5,7 +5,7 @@ One asyncio datagram endpoint. Every datagram is first screened by its sender
 that sends a valid HIL_ACTUATOR_CONTROLS or session start (or the ``--autopilot`` one), and a
 datagram from any other address is dropped unparsed, counted and logged at a bounded rate: it
 neither steps, resets nor gets an answer. The served peer's datagrams are parsed on their own (a
-datagram is a complete unit; see :func:`sim_vehicle.hil_codec.parse_datagram`): each
+datagram is a complete unit; see :func:`mission.hil_codec.parse_datagram`): each
 HIL_ACTUATOR_CONTROLS is decoded, its session start (``SESSION_START_FLAG``) if any is applied
 first, and its command handed to the :class:`~sim_vehicle.lockstep.LockstepMachine`; the reply
 goes back to the peer, led by the session's COMMAND_ACK when the command carried a session
@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.lockstep import LockstepEvent, LockstepMachine, SessionEvent
 from sim_vehicle.peer_lock import Address, Admission, PeerLock, PeerLockParams, Screen, format_peer
 

@@ -40,7 +40,7 @@ from autopilot.crlb import CrlbParams, posterior_crlb
 from autopilot.service.tlog import read_tlog
 from mission.bathymetry import BathymetryMap
 from mission.flight_profile import TABLE1_SAMPLE_TIME_S
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.lockstep import MAG_SIGMA_GAUSS
 from sim_vehicle.sensors import GpsParams, ImuNoise, SonarParams
 

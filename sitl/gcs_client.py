@@ -24,7 +24,7 @@ from mission.mission_items import MissionPlan
 from mission.mission_protocol import GcsMissionClient, OperationResult, Step
 from mission.signing import SigningState
 from mission.statustext import StatustextAssembler
-from sim_vehicle import hil_codec
+from mission import hil_codec
 
 Message = mavlink.MAVLink_message
 

@@ -8,7 +8,7 @@ processes depend on telemetry, not the reverse). Each function names the attribu
 - ``PlannedRoute`` (autopilot.planner): waypoints_en_m, length_m, planner;
 - ``GuidanceOutput`` (autopilot.guidance): desired_theta_rad, desired_speed_m_s, cross_track_m,
   distance_to_waypoint_m, active_index, finished, thrust_n, yaw_torque_n_m;
-- ``TruthState`` (sim_vehicle.hil_codec) / ``LauvState`` (sim_vehicle.dynamics).
+- ``TruthState`` (mission.hil_codec) / ``LauvState`` (sim_vehicle.dynamics).
 
 A ``georef`` is anything with ``to_geodetic(east_m, north_m) -> (lat_deg, lon_deg)``, e.g. the
 ``BathymetryMap``. These run on the control loop's thread, so each is a handful of float

@@ -14,7 +14,7 @@ from autopilot.service.navigator import GoalRefused, ManualInput, Navigator
 from autopilot.service.params import ParamTable
 from autopilot.service.sim_link import FrameKind, SimSession
 from mission.maps import load_map
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.dynamics import LauvState
 from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig
 

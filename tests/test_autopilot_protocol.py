@@ -20,7 +20,7 @@ from autopilot.service.tlog import TlogWriter, read_tlog
 from autopilot.service.vehicle_state import SensorHealth, VehicleState
 from mission.maps import load_map
 from mission.vehicle_interface import ActuatorCommand, SensorSample
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.sensors import SonarParams
 
 GCS = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)

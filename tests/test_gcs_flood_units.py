@@ -9,7 +9,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.service.failsafe import LinkEvent, LinkState, Watchdog
-from sim_vehicle import hil_codec
+from mission import hil_codec
 
 
 def test_watchdog_does_not_count_own_stall_as_silence():

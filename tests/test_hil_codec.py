@@ -9,7 +9,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mission.maps import load_map
 from mission.vehicle_interface import ActuatorCommand, GpsFix, SensorSample
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.dynamics import LauvState
 from sim_vehicle.sensors import SonarParams
 

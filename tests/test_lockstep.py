@@ -10,7 +10,8 @@ import pytest
 from mission.builtin_maps import TOY_START_EN_M
 from mission.maps import load_map
 from mission.vehicle_interface import ActuatorCommand, SensorSample
-from sim_vehicle import hil_codec, lockstep
+from mission import hil_codec
+from sim_vehicle import lockstep
 from sim_vehicle.dynamics import LauvState
 from sim_vehicle.lockstep import FrameSimulator, LockstepEvent, LockstepMachine, SessionEvent, SimConfig
 

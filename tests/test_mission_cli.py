@@ -24,7 +24,7 @@ from autopilot.service.telemetry import statustexts
 from mission import cli as mission_cli
 from mission.bathymetry import BathymetryMap
 from mission.geodesy import Georeference
-from mission.mavlink_udp import new_parser, parse_datagram
+from mission.hil_codec import new_parser, parse_datagram
 from mission.mission_files import read_mission_file, write_qgc_plan, write_wpl
 from mission.mission_items import GeoPosition, MissionPlan, MissionValidator, Surface, Waypoint
 from mission.mission_protocol import UploadFailed, VehicleMissionServer, mission_current_message

@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mission.bathymetry import BathymetryMap
 from mission.geodesy import Georeference
-from mission.mavlink_udp import new_parser, parse_datagram
+from mission.hil_codec import new_parser, parse_datagram
 from mission.mission_items import (
     FRAME_GLOBAL,
     FRAME_GLOBAL_INT,

@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from mission.bathymetry import BathymetryMap
 from mission.builtin_maps import TOY_GOAL_EN_M, TOY_START_EN_M, toy_map
 from mission.geodesy import Georeference
-from mission.mavlink_udp import new_parser, parse_datagram
+from mission.hil_codec import new_parser, parse_datagram
 from mission.mission_items import (
     FRAME_GLOBAL,
     FRAME_GLOBAL_RELATIVE_ALT,

@@ -32,7 +32,7 @@ from mission.bathymetry import BathymetryMap
 from mission.flight_profile import imu_noise_scale, profile_for, profile_kind
 from mission.geodesy import Georeference
 from mission.maps import load_map
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.dynamics import LauvState
 from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig
 from sim_vehicle.sensors import ImuNoise

@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from test_mission_protocol import LossyLink
 
 from autopilot.service.params import ParamKind, ParamListTransfer, ParamProtocol, ParamSpec, ParamTable
-from mission.mavlink_udp import new_parser, parse_datagram
+from mission.hil_codec import new_parser, parse_datagram
 from mission.param_files import ParamValue
 from mission.param_protocol import (
     ParamListFetch,
@@ -120,7 +120,7 @@ def got(result) -> list[tuple[str, float, int]]:
 
 
 def from_vehicle(msg: M.MAVLink_message, sysid: int = 1, compid: int = 1) -> M.MAVLink_message:
-    (parsed,), _ = parse_datagram(new_parser(), msg.pack(M.MAVLink(None, srcSystem=sysid, srcComponent=compid)))
+    (parsed,) = parse_datagram(new_parser(), msg.pack(M.MAVLink(None, srcSystem=sysid, srcComponent=compid))).messages
     return parsed
 
 

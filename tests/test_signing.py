@@ -27,7 +27,7 @@ from mission.signing import (
     timestamp_at,
     write_key_file,
 )
-from sim_vehicle import hil_codec
+from mission import hil_codec
 
 KEY = bytes(range(1, 33))
 OTHER = bytes(range(101, 133))

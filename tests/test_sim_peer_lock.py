@@ -14,7 +14,7 @@ from autopilot.service.sim_link import FrameKind, SimSession
 from mission.builtin_maps import TOY_START_EN_M
 from mission.maps import load_map
 from mission.vehicle_interface import ActuatorCommand
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.__main__ import parse_config
 from sim_vehicle.dynamics import LauvState
 from sim_vehicle.lockstep import FrameSimulator, LockstepMachine, SimConfig

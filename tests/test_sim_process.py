@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from mission.builtin_maps import TOY_START_EN_M
 from mission.maps import load_map
 from mission.vehicle_interface import ActuatorCommand
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.__main__ import parse_config
 from sim_vehicle.dynamics import LauvParams
 

@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.service.tlog import TlogWriter
 from mission.maps import load_map
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.lockstep import seed_streams
 from sim_vehicle.world import WorldParams, make_world
 from sitl.evaluation import consistency, crlb_rmse_m, evaluate, read_trajectories

@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from test_sitl_failsafe import _arm, work  # noqa: F401  (work is a fixture)
 
 from mission.mission_files import read_mission_file
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sitl.gcs_client import GcsClient
 from sitl.processes import start_autopilot, start_sim
 

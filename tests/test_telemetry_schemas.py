@@ -231,7 +231,7 @@ def test_nav_adapter_reads_a_nav_estimate():
 
 def test_truth_adapter_agrees_with_the_simulator_codec():
     from sim_vehicle.dynamics import LauvState
-    from sim_vehicle.hil_codec import truth_from_state
+    from mission.hil_codec import truth_from_state
 
     state = LauvState(east_m=5.0, north_m=6.0, theta_rad=0.7, u_m_s=1.2, v_m_s=0.1, r_rad_s=0.02, depth_m=12.0)
     geo = FlatGeoref()

@@ -22,7 +22,7 @@ from mission.geodesy import Georeference
 from mission.map_io import save_npz
 from mission.maps import load_map
 from mission.vehicle_interface import ActuatorCommand
-from sim_vehicle import hil_codec
+from mission import hil_codec
 from sim_vehicle.__main__ import build_world, parse_config
 from sim_vehicle.dynamics import LauvState
 from sim_vehicle.lockstep import FrameSimulator, SimConfig, seed_streams

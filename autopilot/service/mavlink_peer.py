@@ -3,7 +3,7 @@
 MAVLink parsing is stateful (partial packets, sequence and signing state per stream), so every
 peer on every link gets its own parser and two ground stations never share one. Each datagram is
 parsed as a complete unit: a truncated packet at its end is dropped, it cannot swallow the start
-of the next datagram (:func:`sim_vehicle.hil_codec.parse_datagram`, the codec's pure parser).
+of the next datagram (:func:`mission.hil_codec.parse_datagram`, the codec's pure parser).
 
 Signing (:mod:`mission.signing`): with a :class:`~mission.signing.SigningState` the parser checks
 and the packer signs with it; every peer of the service shares the one state (key, timestamp,
@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.service.links import Address
 from mission.signing import SigningState
-from sim_vehicle import hil_codec
+from mission import hil_codec
 
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1: GCSs only create vehicles from it
 

@@ -1,6 +1,6 @@
 """The autopilot's side of the lockstep HIL link to ``lauv-sim`` (sans-I/O).
 
-Contract (``docs/sitl-protocol.md``, codec :mod:`sim_vehicle.hil_codec`): the autopilot sends
+Contract (``docs/sitl-protocol.md``, codec :mod:`mission.hil_codec`): the autopilot sends
 HIL_ACTUATOR_CONTROLS with a frame counter (controls[15], from 1, +1 per new command); the
 simulator answers each new counter with one datagram [HIL_STATE_QUATERNION] DISTANCE_SENSOR
 [HIL_GPS] HIL_SENSOR, re-sends the same datagram for a repeated counter and ignores a lower one.
@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink
 
 from mission.vehicle_interface import ActuatorCommand, SensorSample
-from sim_vehicle import hil_codec
+from mission import hil_codec
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim_vehicle import hil_codec  # the pure SITL codec: robust datagram parsing
+from mission import hil_codec  # the pure SITL codec: robust datagram parsing
 
 log = logging.getLogger(__name__)
 
