@@ -209,6 +209,21 @@ class NoVehicle(RuntimeError):
     pass
 
 
+def _heard_summary(heard: dict[tuple[int, int], dict[str, int]]) -> str:
+    """What was heard instead of a vehicle's HEARTBEAT (for NoVehicle), in a few words."""
+    if not heard:
+        return "nothing was received at all (no MAVLink frame passed)"
+    parts = []
+    for (system, component), kinds in sorted(heard.items(), key=lambda kv: -sum(kv[1].values()))[:3]:
+        names = ", ".join(sorted(kinds, key=lambda k: -kinds[k])[:4]) + (", ..." if len(kinds) > 4 else "")
+        parts.append(f"{sum(kinds.values())} frame(s) from system {system} component {component} ({names})")
+    more = f" and {len(heard) - 3} other sender(s)" if len(heard) > 3 else ""
+    vehicle_talks = any(c == VEHICLE_COMPID and "HEARTBEAT" not in kinds for (_, c), kinds in heard.items())
+    why = (": a vehicle that talks but sends us no HEARTBEAT (it may keep no slot for us, e.g. its ground-station "
+           "table is full and churning)" if vehicle_talks else "")
+    return "heard " + "; ".join(parts) + more + why
+
+
 class Session:
     """The ground station on one link: heartbeats, vehicle discovery, waiting loops."""
 
@@ -272,8 +287,11 @@ class Session:
     def wait_for_vehicle(self, timeout_s: float) -> int:
         """The system id of the first HEARTBEAT from component 1 (matching --target-system)."""
         deadline = self.clock() + timeout_s
+        heard: dict[tuple[int, int], dict[str, int]] = {}  # (system, component) -> message type -> count
         while self.clock() < deadline:
             for msg in self.pump(deadline):
+                kinds = heard.setdefault((msg.get_srcSystem(), msg.get_srcComponent()), {})
+                kinds[msg.get_type()] = kinds.get(msg.get_type(), 0) + 1
                 if (msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT and msg.get_srcComponent() == VEHICLE_COMPID
                         and msg.type != mavlink.MAV_TYPE_GCS):
                     self.target_system = msg.get_srcSystem()
@@ -283,7 +301,7 @@ class Session:
                     return self.target_system
         raise NoVehicle("no HEARTBEAT from a vehicle (component 1"
                         + (f", system {self.target_system}" if self.target_system is not None else "")
-                        + f") on {self.link.url} within {timeout_s:g} s")
+                        + f") on {self.link.url} within {timeout_s:g} s; " + _heard_summary(heard))
 
     def run_mission(self, client: GcsMissionClient, first: Step, *, cap_s: float) -> OperationResult:
         """Drive ``client`` until its operation ends (cancelled as TIMEOUT after ``cap_s``)."""
