@@ -39,7 +39,7 @@ def tlog(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("replay_sitl")
     proc = subprocess.run(
         [sys.executable, "-m", "sitl", "--out", str(out), "--seed", "4", "--particles", "150",
-         "--goal-east", "35", "--goal-north", "20", "--keep-logs", "--no-progress", "--no-figures"],
+         "--goal-east", "35", "--goal-north", "20", "--keep-logs", "--no-progress", "--no-figures", "--no-zenoh"],
         capture_output=True, text=True, timeout=RUN_TIMEOUT_S, start_new_session=True, cwd=str(ROOT),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -115,7 +115,8 @@ def test_lauv_sitl_flies_a_mission_file(tmp_path):
     """``lauv-sitl --mission FILE``: upload, arm, MISSION_START, every item reached, the same report."""
     mission = ROOT / "examples" / "toy-mission.plan"
     proc = subprocess.run(
-        [sys.executable, "-m", "sitl", "--mission", str(mission), "--out", str(tmp_path), "--seed", "0", "--no-progress"],
+        [sys.executable, "-m", "sitl", "--mission", str(mission), "--out", str(tmp_path), "--seed", "0", "--no-progress",
+         "--no-zenoh"],  # Zenoh's default port stays free for the README flight (tests run in parallel)
         capture_output=True, text=True, timeout=RUN_TIMEOUT_S, start_new_session=True, cwd=str(ROOT),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
