@@ -18,7 +18,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from autopilot.service.config import DEFAULT_GCS_URLS, GCS_FAILSAFE_ACTIONS, ServiceConfig, default_state_dir
+from autopilot.service.config import DEFAULT_GCS_URLS, GCS_FAILSAFE_ACTIONS, GCS_SCHEMES, ServiceConfig, default_state_dir
 from autopilot.service.links import LinkUrl, LinkUrlError, parse_link_url
 from mission.cli_types import int_in as _int_in, non_negative as _non_negative, positive as _positive
 from mission.signing import SigningKeyError, load_key_file
@@ -37,8 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim", required=True, metavar="udp://HOST:PORT", help="the simulator (its READY line's URL)")
     p.add_argument("--gcs", action="append", metavar="URL",
                    help="ground-station link, repeatable: udpin://HOST:PORT (listen, answer whoever talks; "
-                        "port 0 = OS-chosen) or udpout://HOST:PORT (send to a listening GCS) "
-                        f"(default: {' and '.join(DEFAULT_GCS_URLS)}, as PX4 SITL)")
+                        "port 0 = OS-chosen), udpout://HOST:PORT (send to a listening GCS), tcpin://HOST:PORT "
+                        "(listen for TCP connections, one GCS each, as ArduPilot SITL's 5760; port 0 = OS-chosen) "
+                        "or serial:///dev/DEVICE:BAUD (also ?baud=BAUD; a telemetry radio or USB link, default "
+                        f"57600) (default: {' and '.join(DEFAULT_GCS_URLS)}, as PX4 SITL)")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback addresses")
     p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                    help="MAVLink 2 signing key: a file of 32 raw bytes, 64 hex digits, or 'passphrase:WORD' "
@@ -89,7 +91,7 @@ def parse_config(argv: Sequence[str] | None, parser: argparse.ArgumentParser | N
     gcs: list[LinkUrl] = []
     for text in a.gcs or DEFAULT_GCS_URLS:
         try:
-            gcs.append(parse_link_url(text, schemes=("udpin", "udpout"), allow_remote=a.allow_remote))
+            gcs.append(parse_link_url(text, schemes=GCS_SCHEMES, allow_remote=a.allow_remote))
         except LinkUrlError as exc:
             parser.error(f"argument --gcs: {exc}")
     secure: list[LinkUrl] = []

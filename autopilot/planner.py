@@ -714,6 +714,41 @@ def _keep_margin(deep_enough: np.ndarray, hazard_m: np.ndarray, margin_m: float,
     return allowed
 
 
+@dataclass(frozen=True, eq=False)  # eq on arrays would be ambiguous
+class FenceClearance:
+    """Geofences for the planner (the safety envelope's, :mod:`autopilot.envelope`): the signed
+    distance (m) of every cell centre to the allowed area's boundary, positive inside
+    (``mission.fence_geometry.LocalGeofence.signed_distance_grid_m``), and the margin routes keep
+    from it. Applied like the hazard margin: no cell nearer the boundary than ``margin_m`` is
+    entered, a start inside the margin (or beyond the fence: an RTL after a breach) leaves it the
+    steepest way in (:func:`route_costs.escape_cells` on this distance); a goal inside it is
+    refused."""
+
+    distance_m: np.ndarray
+    margin_m: float
+
+
+def _keep_fence(deep_enough: np.ndarray, allowed: np.ndarray, fence: FenceClearance | None, start, goal) -> np.ndarray:
+    if fence is None:
+        return allowed
+    inside = fence.distance_m >= fence.margin_m
+    g_en, g_cell = goal if goal is not None else (None, None)
+    if g_cell is not None and not inside[g_cell]:
+        d = float(fence.distance_m[g_cell])
+        where = f"{-d:.1f} m beyond the geofence" if d < 0 else f"{d:.1f} m inside the geofence"
+        raise PlanningError(f"goal {_fmt_en(g_en)} is {where}, inside the fence margin of {fence.margin_m:g} m")
+    allowed = allowed & inside
+    s_en, s_cell = start
+    if not allowed[s_cell]:
+        way = route_costs.escape_cells(deep_enough, fence.distance_m, s_cell, fence.margin_m)
+        if way is None:
+            raise PlanningError(f"start {_fmt_en(s_en)} is {fence.distance_m[s_cell]:.1f} m from the geofence and "
+                                f"no route gets {fence.margin_m:g} m inside it")
+        rows, cols = zip(*way)
+        allowed[list(rows), list(cols)] = True
+    return allowed
+
+
 def _plan(
     bathymetry: BathymetryMap,
     start_en_m,
@@ -721,11 +756,13 @@ def _plan(
     vehicle_depth_m: float,
     params: PlannerParams,
     planner: Literal["localization-aware", "shortest"],
+    fence: FenceClearance | None = None,
 ) -> PlannedRoute:
     deep_enough, hazard_m = _hazards(bathymetry, vehicle_depth_m, params)
     start_en, start = _snap(bathymetry, deep_enough, start_en_m, "start", vehicle_depth_m, params.clearance_m)
     goal_en, goal = _snap(bathymetry, deep_enough, goal_en_m, "goal", vehicle_depth_m, params.clearance_m)
     traversable = _keep_margin(deep_enough, hazard_m, params.hazard_margin_m, ((start_en, start, "start"), (goal_en, goal, "goal")))
+    traversable = _keep_fence(deep_enough, traversable, fence, (start_en, start), (goal_en, goal))
     soft_cost = route_costs.hazard_soft_cost(
         hazard_m, margin_m=params.hazard_margin_m, soft_width_m=params.hazard_soft_m, soft_cost=params.hazard_soft_cost
     )
@@ -761,6 +798,7 @@ def _plan(
             f"no route from {_fmt_en(start_en)} to {_fmt_en(goal_en)}: goal unreachable at vehicle depth "
             f"{vehicle_depth_m:.1f} m + clearance {params.clearance_m:.1f} m"
             + (f", keeping {params.hazard_margin_m:g} m from hazards (the hazard margin)" if params.hazard_margin_m > 0 else "")
+            + (f" and {fence.margin_m:g} m from the geofence" if fence is not None else "")
         )
     if _numba_available() and traversable.size >= AUTO_SWEEP_MIN_CELLS:
         cells = _greedy_route_numba(values, payoff, traversable, start, goal, params.allow_corner_cutting)
@@ -809,9 +847,11 @@ def plan_route(
     *,
     vehicle_depth_m: float,
     params: PlannerParams = PlannerParams(),
+    fence: FenceClearance | None = None,
 ) -> PlannedRoute:
-    """The paper's localization-aware route from start to goal (local metres east, north)."""
-    return _plan(bathymetry, start_en_m, goal_en_m, vehicle_depth_m, params, "localization-aware")
+    """The paper's localization-aware route from start to goal (local metres east, north),
+    keeping ``fence.margin_m`` from the geofence if given."""
+    return _plan(bathymetry, start_en_m, goal_en_m, vehicle_depth_m, params, "localization-aware", fence)
 
 
 def plan_shortest_route(
@@ -821,13 +861,14 @@ def plan_shortest_route(
     *,
     vehicle_depth_m: float,
     params: PlannerParams = PlannerParams(),
+    fence: FenceClearance | None = None,
 ) -> PlannedRoute:
     """Baseline: shortest 8-connected route (terrain ignored), same grid, moves and traversability.
 
     Uses params only for clearance_m, allow_corner_cutting and lambda_goal; waypoints are
     simplified by line of sight.
     """
-    return _plan(bathymetry, start_en_m, goal_en_m, vehicle_depth_m, params, "shortest")
+    return _plan(bathymetry, start_en_m, goal_en_m, vehicle_depth_m, params, "shortest", fence)
 
 
 def cell_information_per_m2(bathymetry: BathymetryMap, params: PlannerParams) -> np.ndarray:
@@ -846,7 +887,8 @@ RECOVERY_MIN_CELLS = 3
 
 
 def nearest_informative_en_m(
-    bathymetry: BathymetryMap, start_en_m, *, vehicle_depth_m: float, params: PlannerParams, sigma_m: float
+    bathymetry: BathymetryMap, start_en_m, *, vehicle_depth_m: float, params: PlannerParams, sigma_m: float,
+    fence: FenceClearance | None = None,
 ) -> tuple[float, float]:
     """The nearest (along the grid, keeping the hazard margin) centre of a 3x3 patch whose mean
     crossing information is at least 1/sigma_m² (i.e. one crossing would bring the position to
@@ -856,6 +898,7 @@ def nearest_informative_en_m(
     deep_enough, hazard_m = _hazards(bathymetry, vehicle_depth_m, params)
     start_en, start = _snap(bathymetry, deep_enough, start_en_m, "start", vehicle_depth_m, params.clearance_m)
     traversable = _keep_margin(deep_enough, hazard_m, params.hazard_margin_m, ((start_en, start, "start"),))
+    traversable = _keep_fence(deep_enough, traversable, fence, (start_en, start), None)
     patch = ndimage.uniform_filter(cell_information_per_m2(bathymetry, params), size=3, mode="constant")
     rows, cols = np.indices(traversable.shape)
     far_enough = np.maximum(np.abs(rows - start[0]), np.abs(cols - start[1])) >= RECOVERY_MIN_CELLS
@@ -886,14 +929,16 @@ def plan_recovery_route(
     params: PlannerParams = PlannerParams(),
     sigma_m: float,
     aware: bool = True,
+    fence: FenceClearance | None = None,
 ) -> PlannedRoute:
     """A route that first goes over the nearest informative terrain (:func:`nearest_informative_en_m`
     with ``sigma_m``), then on to the goal: two legs of :func:`plan_route` (or of the shortest
     planner with ``aware=False``) joined at the detour point."""
-    via = nearest_informative_en_m(bathymetry, start_en_m, vehicle_depth_m=vehicle_depth_m, params=params, sigma_m=sigma_m)
+    via = nearest_informative_en_m(bathymetry, start_en_m, vehicle_depth_m=vehicle_depth_m, params=params, sigma_m=sigma_m,
+                                   fence=fence)
     planner = plan_route if aware else plan_shortest_route
-    first = planner(bathymetry, start_en_m, via, vehicle_depth_m=vehicle_depth_m, params=params)
-    second = planner(bathymetry, via, goal_en_m, vehicle_depth_m=vehicle_depth_m, params=params)
+    first = planner(bathymetry, start_en_m, via, vehicle_depth_m=vehicle_depth_m, params=params, fence=fence)
+    second = planner(bathymetry, via, goal_en_m, vehicle_depth_m=vehicle_depth_m, params=params, fence=fence)
     cells = np.concatenate([first.cells_rc, second.cells_rc[1:]])
     waypoints = np.concatenate([first.waypoints_en_m, second.waypoints_en_m[1:]])
     for array in (cells, waypoints):

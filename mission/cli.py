@@ -38,10 +38,17 @@ from typing import IO, Literal
 from pymavlink.dialects.v20 import common as mavlink
 
 from mission.link_url import SerialUrl
-from mission.mavlink_stream import MavlinkStreamLink, open_link
-from mission.mavlink_udp import LinkUrl, LinkUrlError, MavlinkUdpLink, parse_link_url
-from mission.mission_files import MissionFileError, PlanFile, read_mission_file, write_mission_file
-from mission.mission_items import FRAME_GLOBAL, GeoPosition
+from mission.mavlink_stream import open_link
+from mission.mavlink_udp import LinkUrl, LinkUrlError, parse_link_url
+from mission.fence import FenceRefused, Geofence, RallyPlan
+from mission.mission_files import MissionFileError, format_for_path, read_mission_file, write_mission_file
+from mission.mission_items import (
+    MISSION_TYPE_ALL,
+    MISSION_TYPE_FENCE,
+    MISSION_TYPE_MISSION,
+    MISSION_TYPE_RALLY,
+    MissionPlan,
+)
 from mission.mission_protocol import (
     CANCELLED,
     GCS_SYSID,
@@ -49,7 +56,6 @@ from mission.mission_protocol import (
     GcsMissionClient,
     MissionTimeouts,
     OperationResult,
-    Step,
     opaque_id_of,
 )
 from mission.param_files import name_problem, parse_param_value
@@ -61,7 +67,13 @@ from mission.signing import (
     frame_is_signed,
     load_key_file,
 )
-from mission.statustext import StatustextAssembler
+from mission.gcs_session import (  # noqa: F401  (CommandTransaction, command_result_name: public here too)
+    VEHICLE_COMPID,
+    CommandTransaction,
+    NoVehicle,
+    Session,
+    command_result_name,
+)
 
 log = logging.getLogger(__name__)
 
@@ -74,8 +86,6 @@ EXIT_NO_VEHICLE = 5
 EXIT_SIGNING = 6
 EXIT_INTERRUPTED = 130
 
-VEHICLE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
-HEARTBEAT_PERIOD_S = 1.0
 MONITOR_PERIOD_S = 0.5  # ~2 Hz refresh
 LINK_LOST_S = 3.0
 WARNING_HOLD_S = 10.0
@@ -86,6 +96,10 @@ MODE_NAMES = {**{v: k for k, v in MODES.items()}, 0: "STABILIZE", 2: "ALT_HOLD",
 MISSION_STATES = {0: "UNKNOWN", 1: "NO_MISSION", 2: "NOT_STARTED", 3: "ACTIVE", 4: "PAUSED", 5: "COMPLETE"}
 
 Action = Literal["upload", "download", "clear", "arm", "disarm", "mode", "start", "monitor", "param"]
+# --type of upload / download / clear: which of the vehicle's plans (MAV_MISSION_TYPE).
+PLAN_TYPES = {"mission": MISSION_TYPE_MISSION, "fence": MISSION_TYPE_FENCE, "rally": MISSION_TYPE_RALLY}
+PLAN_TYPE_CHOICES = (*PLAN_TYPES, "all")
+PLAN_WORDS = {MISSION_TYPE_MISSION: "mission", MISSION_TYPE_FENCE: "fence", MISSION_TYPE_RALLY: "rally points"}
 PARAM_ACTIONS = ("list", "get", "set", "save", "load")  # lauv-mission param ... (mission/param_cli.py)
 
 
@@ -107,8 +121,11 @@ class CliConfig:
     param_action: str | None = None  # one of PARAM_ACTIONS
     param_name: str | None = None
     param_value: float | None = None
+    plan_type: str | None = None  # upload/download/clear --type (None: by the file, see _plans_for_upload)
 
     def __post_init__(self) -> None:
+        if self.plan_type is not None and self.plan_type not in PLAN_TYPE_CHOICES:
+            raise ValueError(f"--type must be one of {', '.join(PLAN_TYPE_CHOICES)}, got {self.plan_type!r}")
         if self.action == "param":
             if self.param_action not in PARAM_ACTIONS:
                 raise ValueError(f"param needs one of {', '.join(PARAM_ACTIONS)}, got {self.param_action!r}")
@@ -136,230 +153,7 @@ class CliConfig:
             raise ValueError(f"--duration must be > 0, got {self.duration_s}")
 
 
-# --- commands (sans-I/O) ---------------------------------------------------------------------------------------
-class CommandTransaction:
-    """One COMMAND_LONG: resent (confirmation + 1) on timeout, at most ``retries`` times.
-
-    ``result`` is the MAV_RESULT of the matching COMMAND_ACK, None while waiting or after the
-    last timeout (``done`` tells which). IN_PROGRESS extends the wait without counting a retry,
-    but at most ``retries`` + 1 times too, so the whole exchange stays bounded.
-    """
-
-    def __init__(self, *, target_system: int, target_component: int, command: int, params: tuple[float, ...],
-                 timeout_s: float, retries: int, sysid: int = GCS_SYSID, compid: int = MISSIONPLANNER_COMPID) -> None:
-        if len(params) != 7:
-            raise ValueError("COMMAND_LONG has 7 params")
-        self.target_system = target_system
-        self.target_component = target_component
-        self.command = command
-        self.params = params
-        self.timeout_s = timeout_s
-        self.retries = retries
-        self.sysid = sysid
-        self.compid = compid
-        self.attempts = 0
-        self.in_progress_waits = 0
-        self.result: int | None = None
-        self.done = False
-        self.deadline_s = math.inf
-
-    def _message(self) -> mavlink.MAVLink_command_long_message:
-        return mavlink.MAVLink_command_long_message(self.target_system, self.target_component, self.command,
-                                                    min(self.attempts - 1, 255), *self.params)
-
-    def start(self, *, now_s: float) -> mavlink.MAVLink_message:
-        self.attempts = 1
-        self.deadline_s = now_s + self.timeout_s
-        return self._message()
-
-    def receive(self, msg: mavlink.MAVLink_message, *, now_s: float) -> None:
-        if self.done or msg.get_msgId() != mavlink.MAVLINK_MSG_ID_COMMAND_ACK or msg.command != self.command:
-            return
-        if msg.get_srcSystem() != self.target_system:
-            return
-        if getattr(msg, "target_system", 0) not in (0, self.sysid) or getattr(msg, "target_component", 0) not in (0, self.compid):
-            return
-        if msg.result == mavlink.MAV_RESULT_IN_PROGRESS and self.in_progress_waits < self.retries + 1:
-            self.in_progress_waits += 1
-            self.deadline_s = now_s + self.timeout_s
-            return
-        self.result = int(msg.result)
-        self.done = True
-
-    def poll(self, *, now_s: float) -> mavlink.MAVLink_message | None:
-        if self.done or now_s < self.deadline_s:
-            return None
-        if self.attempts > self.retries:
-            self.done = True
-            return None
-        self.attempts += 1
-        self.deadline_s = now_s + self.timeout_s
-        return self._message()
-
-
-def command_result_name(result: int | None) -> str:
-    if result is None:
-        return "TIMEOUT"
-    entry = mavlink.enums["MAV_RESULT"].get(result)
-    return entry.name if entry is not None else f"MAV_RESULT_{result}"
-
-
-# --- the link session ---------------------------------------------------------------------------------------------
-class NoVehicle(RuntimeError):
-    pass
-
-
-def _heard_summary(heard: dict[tuple[int, int], dict[str, int]]) -> str:
-    """What was heard instead of a vehicle's HEARTBEAT (for NoVehicle), in a few words."""
-    if not heard:
-        return "nothing was received at all (no MAVLink frame passed)"
-    parts = []
-    for (system, component), kinds in sorted(heard.items(), key=lambda kv: -sum(kv[1].values()))[:3]:
-        names = ", ".join(sorted(kinds, key=lambda k: -kinds[k])[:4]) + (", ..." if len(kinds) > 4 else "")
-        parts.append(f"{sum(kinds.values())} frame(s) from system {system} component {component} ({names})")
-    more = f" and {len(heard) - 3} other sender(s)" if len(heard) > 3 else ""
-    vehicle_talks = any(c == VEHICLE_COMPID and "HEARTBEAT" not in kinds for (_, c), kinds in heard.items())
-    why = (": a vehicle that talks but sends us no HEARTBEAT (it may keep no slot for us, e.g. its ground-station "
-           "table is full and churning)" if vehicle_talks else "")
-    return "heard " + "; ".join(parts) + more + why
-
-
-class Session:
-    """The ground station on one link: heartbeats, vehicle discovery, waiting loops."""
-
-    def __init__(self, link: MavlinkUdpLink | MavlinkStreamLink, *, clock: Callable[[], float],
-                 target_system: int | None = None,
-                 on_message: Callable[[mavlink.MAVLink_message, float], None] | None = None) -> None:
-        self.link = link
-        self.clock = clock
-        self.target_system = target_system
-        self.on_message = on_message
-        # Whole STATUSTEXTs as they complete (long ones come in 50-character chunks), and who
-        # wants them as they do (the monitor's status line).
-        self.on_text: Callable[[int, str, float], None] | None = None
-        self.next_heartbeat_s = -math.inf
-        self.texts: list[tuple[int, str]] = []
-        self.latest: dict[int, mavlink.MAVLink_message] = {}
-        self._assembler = StatustextAssembler()
-
-    def _keep_texts(self, texts, now_s: float) -> None:
-        for t in texts:
-            self.texts.append((t.severity, t.text))
-            if self.on_text is not None:
-                self.on_text(t.severity, t.text, now_s)
-
-    def _heartbeat_if_due(self) -> None:
-        now = self.clock()
-        if now >= self.next_heartbeat_s:
-            self.link.send(mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
-            self.next_heartbeat_s = now + HEARTBEAT_PERIOD_S
-
-    def send(self, step_or_msg: Step | mavlink.MAVLink_message | None) -> None:
-        if step_or_msg is None:
-            return
-        if isinstance(step_or_msg, Step):
-            for out in step_or_msg.messages:
-                self.link.send(out.message)
-        else:
-            self.link.send(step_or_msg)
-
-    def pump(self, until_s: float) -> list[mavlink.MAVLink_message]:
-        """Wait for messages until ``until_s`` (or the first batch), sending heartbeats meanwhile."""
-        self._heartbeat_if_due()
-        now = self.clock()
-        wait = max(0.0, min(until_s, self.next_heartbeat_s) - now)
-        messages = self.link.receive(wait)
-        now = self.clock()
-        out = []
-        for msg in messages:
-            if self.target_system is not None and msg.get_srcSystem() != self.target_system:
-                continue
-            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
-                self._keep_texts(self._assembler.add_message(msg, now_s=now), now)
-            self.latest[msg.get_msgId()] = msg
-            if self.on_message is not None:
-                self.on_message(msg, now)
-            out.append(msg)
-        self._keep_texts(self._assembler.poll(now), now)  # a text whose end was lost
-        return out
-
-    def wait_for_vehicle(self, timeout_s: float) -> int:
-        """The system id of the first HEARTBEAT from component 1 (matching --target-system)."""
-        deadline = self.clock() + timeout_s
-        heard: dict[tuple[int, int], dict[str, int]] = {}  # (system, component) -> message type -> count
-        while self.clock() < deadline:
-            for msg in self.pump(deadline):
-                kinds = heard.setdefault((msg.get_srcSystem(), msg.get_srcComponent()), {})
-                kinds[msg.get_type()] = kinds.get(msg.get_type(), 0) + 1
-                if (msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT and msg.get_srcComponent() == VEHICLE_COMPID
-                        and msg.type != mavlink.MAV_TYPE_GCS):
-                    self.target_system = msg.get_srcSystem()
-                    # Keep only what the chosen vehicle said (others may share the link).
-                    self.latest = {k: m for k, m in self.latest.items() if m.get_srcSystem() == self.target_system}
-                    self.texts.clear()
-                    return self.target_system
-        raise NoVehicle("no HEARTBEAT from a vehicle (component 1"
-                        + (f", system {self.target_system}" if self.target_system is not None else "")
-                        + f") on {self.link.url} within {timeout_s:g} s; " + _heard_summary(heard))
-
-    def run_mission(self, client: GcsMissionClient, first: Step, *, cap_s: float) -> OperationResult:
-        """Drive ``client`` until its operation ends (cancelled as TIMEOUT after ``cap_s``)."""
-        self.send(first)
-        hard_deadline = self.clock() + cap_s
-        try:
-            self._drive(client, hard_deadline, cap_s)
-        except KeyboardInterrupt:
-            self.send(client.cancel(now_s=self.clock()))  # leave the vehicle idle, its plan untouched
-            raise
-        assert client.result is not None
-        return client.result
-
-    def _drive(self, client: GcsMissionClient, hard_deadline: float, cap_s: float) -> None:
-        while client.busy:
-            now = self.clock()
-            if now >= hard_deadline:
-                self.send(client.cancel(now_s=now))
-                assert client.result is not None
-                r = client.result
-                client.result = OperationResult(r.operation, None, r.mission_type, detail=f"gave up after {cap_s:g} s",
-                                                sent_all_items=r.sent_all_items)
-                return
-            due = client.next_deadline_s if client.next_deadline_s is not None else now + 0.1
-            for msg in self.pump(min(due, hard_deadline)):
-                self.send(client.receive(msg, now_s=self.clock()))
-            self.send(client.poll(now_s=self.clock()))
-
-    def run_command(self, txn: CommandTransaction) -> int | None:
-        self.send(txn.start(now_s=self.clock()))
-        while not txn.done:
-            for msg in self.pump(txn.deadline_s):
-                txn.receive(msg, now_s=self.clock())
-            self.send(txn.poll(now_s=self.clock()))
-        return txn.result
-
-    def request_home(self, config: CliConfig) -> GeoPosition | None:
-        """The vehicle's HOME_POSITION (streamed or on MAV_CMD_REQUEST_MESSAGE), if it has one."""
-        msg_id = mavlink.MAVLINK_MSG_ID_HOME_POSITION
-        if msg_id not in self.latest:
-            txn = CommandTransaction(target_system=self.target_system or 1, target_component=VEHICLE_COMPID,
-                                     command=mavlink.MAV_CMD_REQUEST_MESSAGE, params=(msg_id, 0, 0, 0, 0, 0, 0),
-                                     timeout_s=min(config.command_timeout_s, 1.0), retries=1)
-            if self.run_command(txn) == mavlink.MAV_RESULT_ACCEPTED:
-                deadline = self.clock() + 1.0
-                while msg_id not in self.latest and self.clock() < deadline:
-                    self.pump(deadline)
-        home = self.latest.get(msg_id)
-        if home is None:
-            return None
-        try:
-            return GeoPosition(lat_deg=home.latitude / 1e7, lon_deg=home.longitude / 1e7,
-                               depth_m=-home.altitude / 1000.0 + 0.0, frame=FRAME_GLOBAL)
-        except ValueError:
-            return None
-
-    def vehicle_texts(self, since: int) -> list[str]:
-        return [text for severity, text in self.texts[since:] if severity <= mavlink.MAV_SEVERITY_WARNING]
+# --- the link session (mission/gcs_session.py) -------------------------------------------------------------------
 
 
 # --- actions ------------------------------------------------------------------------------------------------------
@@ -395,45 +189,103 @@ def _cap_s(items: int) -> float:
     return 30.0 + 0.5 * items
 
 
-def do_upload(session: Session, config: CliConfig, plan_file: PlanFile, out: IO[str], err: IO[str]) -> int:
-    client = GcsMissionClient(target_system=session.target_system or 1, timeouts=MissionTimeouts())
-    texts_from = len(session.texts)
-    result = session.run_mission(client, client.upload(plan_file.plan, now_s=session.clock()),
-                                 cap_s=_cap_s(len(plan_file.plan)))
-    code = _mission_exit(result, "upload", err, _finish_texts(session, result, texts_from))
-    if code == EXIT_OK:
-        print(f"uploaded {len(plan_file.plan)} items to system {session.target_system} "
-              f"(opaque_id 0x{result.opaque_id:08x})", file=out)
-    return code
+def do_upload(session: Session, config: CliConfig, plans: list[MissionPlan], out: IO[str], err: IO[str]) -> int:
+    """Each plan in turn (mission, fence, rally: QGroundControl's order), stopping at the first
+    that does not go through: the vehicle keeps that one's previous plan, and the ones after it."""
+    for plan in plans:
+        client = GcsMissionClient(target_system=session.target_system or 1, timeouts=MissionTimeouts())
+        texts_from = len(session.texts)
+        result = session.run_mission(client, client.upload(plan, now_s=session.clock()), cap_s=_cap_s(len(plan)))
+        what = "upload" if plan.mission_type == MISSION_TYPE_MISSION else f"{PLAN_WORDS[plan.mission_type]} upload"
+        code = _mission_exit(result, what, err, _finish_texts(session, result, texts_from))
+        if code != EXIT_OK:
+            later = [PLAN_WORDS[p.mission_type] for p in plans[plans.index(plan) + 1:]]
+            if later:
+                print(f"not uploaded: {', '.join(later)}", file=err)
+            return code
+        if plan.mission_type == MISSION_TYPE_MISSION:
+            print(f"uploaded {len(plan)} items to system {session.target_system} "
+                  f"(opaque_id 0x{result.opaque_id:08x})", file=out)
+        else:
+            print(f"uploaded {PLAN_WORDS[plan.mission_type]}: {len(plan)} items to system {session.target_system} "
+                  f"(opaque_id 0x{result.opaque_id:08x})", file=out)
+    return EXIT_OK
+
+
+def _download_types(config: CliConfig) -> list[int]:
+    """--type, or by the file: a .plan holds all three plans (QGroundControl downloads all three
+    into it), any other file the mission."""
+    assert config.file is not None
+    if config.plan_type in PLAN_TYPES:
+        return [PLAN_TYPES[config.plan_type]]
+    if config.plan_type == "all" or format_is_plan(config.file):
+        return [MISSION_TYPE_MISSION, MISSION_TYPE_FENCE, MISSION_TYPE_RALLY]
+    return [MISSION_TYPE_MISSION]
+
+
+def format_is_plan(path: Path) -> bool:
+    return format_for_path(path) == "plan"
 
 
 def do_download(session: Session, config: CliConfig, out: IO[str], err: IO[str]) -> int:
     assert config.file is not None
-    home = session.request_home(config)
-    client = GcsMissionClient(target_system=session.target_system or 1)
-    texts_from = len(session.texts)
-    result = session.run_mission(client, client.download(now_s=session.clock()), cap_s=_cap_s(1000))
-    code = _mission_exit(result, "download", err, _finish_texts(session, result, texts_from))
-    if code != EXIT_OK:
-        return code
-    assert result.plan is not None
+    types = _download_types(config)
+    if len(types) > 1 and not format_is_plan(config.file):
+        print(f"{config.file}: a QGC WPL file holds one plan; --type all needs a .plan", file=err)
+        return EXIT_BAD_INPUT
+    home = session.request_home(config.command_timeout_s) if MISSION_TYPE_MISSION in types else None
+    got: dict[int, OperationResult] = {}
+    for mission_type in types:
+        client = GcsMissionClient(target_system=session.target_system or 1)
+        texts_from = len(session.texts)
+        result = session.run_mission(client, client.download(now_s=session.clock(), mission_type=mission_type),
+                                     cap_s=_cap_s(1000))
+        what = "download" if mission_type == MISSION_TYPE_MISSION else f"{PLAN_WORDS[mission_type]} download"
+        code = _mission_exit(result, what, err, _finish_texts(session, result, texts_from))
+        if code != EXIT_OK:
+            return code
+        assert result.plan is not None
+        got[mission_type] = result
     try:
-        write_mission_file(config.file, result.plan, home)
+        if format_is_plan(config.file):
+            fence = rally = None
+            try:
+                if MISSION_TYPE_FENCE in got:
+                    fence = Geofence.from_plan(got[MISSION_TYPE_FENCE].plan)
+                if MISSION_TYPE_RALLY in got:
+                    rally = RallyPlan.from_plan(got[MISSION_TYPE_RALLY].plan)
+            except FenceRefused as exc:
+                print(f"{config.file}: the vehicle's fence or rally items do not fit a .plan's sections "
+                      f"({exc}); download them to a .waypoints file (--type fence / rally)", file=err)
+                return EXIT_ERROR
+            mission = got[MISSION_TYPE_MISSION].plan if MISSION_TYPE_MISSION in got else MissionPlan()
+            write_mission_file(config.file, mission, home, fence=fence, rally=rally)
+        else:
+            (only,) = got.values()
+            write_mission_file(config.file, only.plan, home)
     except OSError as exc:
         print(f"{config.file}: cannot write: {exc.strerror or exc}", file=err)
         return EXIT_ERROR
-    print(f"downloaded {len(result.plan)} items from system {session.target_system} to {config.file} "
-          f"(opaque_id 0x{result.opaque_id:08x}{', no home position' if home is None else ''})", file=out)
+    for mission_type, result in got.items():
+        if mission_type == MISSION_TYPE_MISSION:
+            print(f"downloaded {len(result.plan)} items from system {session.target_system} to {config.file} "
+                  f"(opaque_id 0x{result.opaque_id:08x}{', no home position' if home is None else ''})", file=out)
+        else:
+            print(f"downloaded {PLAN_WORDS[mission_type]}: {len(result.plan)} items from system "
+                  f"{session.target_system} to {config.file} (opaque_id 0x{result.opaque_id:08x})", file=out)
     return EXIT_OK
 
 
 def do_clear(session: Session, config: CliConfig, out: IO[str], err: IO[str]) -> int:
+    mission_type = MISSION_TYPE_ALL if config.plan_type == "all" else PLAN_TYPES[config.plan_type or "mission"]
     client = GcsMissionClient(target_system=session.target_system or 1)
     texts_from = len(session.texts)
-    result = session.run_mission(client, client.clear(now_s=session.clock()), cap_s=_cap_s(0))
+    result = session.run_mission(client, client.clear(now_s=session.clock(), mission_type=mission_type),
+                                 cap_s=_cap_s(0))
     code = _mission_exit(result, "clear", err, _finish_texts(session, result, texts_from))
     if code == EXIT_OK:
-        print(f"cleared the mission on system {session.target_system}", file=out)
+        what = "mission, fence and rally points" if mission_type == MISSION_TYPE_ALL else PLAN_WORDS[mission_type]
+        print(f"cleared the {what} on system {session.target_system}", file=out)
     return code
 
 
@@ -614,6 +466,10 @@ exit codes:
 files: upload reads QGroundControl .plan or QGC WPL 110 (.waypoints/.txt), recognised by content;
 download writes .plan for a .plan name and QGC WPL otherwise, with the vehicle's home in line 0 /
 plannedHomePosition. WPL line 0 (home) is never uploaded.
+fences and rally points: --type fence|rally|mission|all on upload, download and clear. A .plan's
+geoFence and rallyPoints sections are uploaded after its mission when they are not empty (--type
+all: all three, an empty one clearing that plan, as QGroundControl does); a fence or rally WPL
+file is MAVProxy's (fence save / fence load: no home line).
 parameters: param list | get NAME | set NAME VALUE | save FILE | load FILE. Files are MAVProxy's
 .parm (NAME VALUE) or Mission Planner's .param (NAME,VALUE), '#' comments; a malformed file is
 exit 2 with FILE:LINE and nothing is sent; load sets only what differs, reports unknown names and
@@ -641,11 +497,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--command-retries", type=int, default=3, metavar="N", help="COMMAND_LONG resends (3)")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     sub = p.add_subparsers(dest="action", required=True, metavar="COMMAND")
-    up = sub.add_parser("upload", help="upload a .plan or QGC WPL file (replaces the vehicle's mission atomically)")
+    up = sub.add_parser("upload", help="upload a .plan or QGC WPL file (replaces the vehicle's plans atomically)")
     up.add_argument("file", type=Path, metavar="FILE")
-    down = sub.add_parser("download", help="download the mission to FILE (.plan -> JSON, else QGC WPL)")
+    up.add_argument("--type", dest="plan_type", choices=PLAN_TYPE_CHOICES,
+                    help="which plan: mission, fence or rally (a WPL file's items are of that type; from a .plan, "
+                         "that section), or all (a .plan's three sections, an empty one clearing that plan, as "
+                         "QGroundControl does). Default: a WPL file is a mission; a .plan uploads its mission and "
+                         "the fence and rally sections that are not empty")
+    down = sub.add_parser("download", help="download to FILE (.plan -> JSON, else QGC WPL)")
     down.add_argument("file", type=Path, metavar="FILE")
-    sub.add_parser("clear", help="clear the vehicle's mission")
+    down.add_argument("--type", dest="plan_type", choices=PLAN_TYPE_CHOICES,
+                      help="mission, fence, rally or all (.plan only). Default: a .plan gets all three, another "
+                           "file the mission; a fence or rally WPL file has no home line (MAVProxy's fence save)")
+    clear = sub.add_parser("clear", help="clear the vehicle's mission (--type: fence, rally or all)")
+    clear.add_argument("--type", dest="plan_type", choices=PLAN_TYPE_CHOICES,
+                       help="mission (default), fence, rally or all (MAV_MISSION_TYPE_ALL)")
     arm = sub.add_parser("arm", help="arm (MAV_CMD_COMPONENT_ARM_DISARM)")
     arm.add_argument("--force", action="store_true", help="skip the pre-arm checks (param2 = 21196)")
     sub.add_parser("disarm", help="disarm")
@@ -699,41 +565,52 @@ def parse_config(argv: list[str] | None = None) -> CliConfig:
             heartbeat_timeout_s=args.heartbeat_timeout, command_timeout_s=args.command_timeout,
             command_retries=args.command_retries, count=getattr(args, "count", None),
             duration_s=getattr(args, "duration", None), log_level=args.log_level, signing_key=signing_key,
-            **_param_args(args),
+            plan_type=getattr(args, "plan_type", None), **_param_args(args),
         )
     except (LinkUrlError, ValueError) as exc:
         parser.error(str(exc))  # exits 2
         raise  # unreachable
 
 
-def _load_for_upload(path: Path, err: IO[str]) -> PlanFile | None:
+def _plans_for_upload(path: Path, plan_type: str | None, err: IO[str]) -> list[MissionPlan] | None:
+    """The plans to upload, in QGroundControl's order (mission, fence, rally); None after a
+    message if the file or the --type does not fit.
+
+    A WPL file holds one plan: a mission (default; line 0 is home) or, with --type fence / rally,
+    MAVProxy's fence / rally file (no home line). A .plan holds three: by default its mission
+    and the fence / rally sections that have something (an empty section leaves the vehicle's
+    plan alone: an old mission file must not silently remove a fence); --type all sends all
+    three, an empty section clearing that plan, as QGroundControl's upload does."""
+    mission_type = PLAN_TYPES.get(plan_type or "mission", MISSION_TYPE_MISSION)
     try:
-        plan_file = read_mission_file(path)
+        plan_file = read_mission_file(path, mission_type=mission_type)
     except MissionFileError as exc:
         print(f"bad mission file: {exc}", file=err)
         return None
-    extras = []
-    if plan_file.fence_shapes:
-        extras.append(f"{plan_file.fence_shapes} geofence shape(s)")
-    if plan_file.rally_points:
-        extras.append(f"{plan_file.rally_points} rally point(s)")
-    if extras:
-        print(f"bad mission file: {path}: has {' and '.join(extras)}, which this vehicle does not support "
-              f"(FENCE and RALLY uploads are refused with MAV_MISSION_UNSUPPORTED); remove them and upload again",
-              file=err)
-        return None
-    return plan_file
+    if plan_file.format == "wpl":
+        if plan_type == "all":
+            print(f"bad mission file: {path}: a QGC WPL file holds one plan; give --type mission, fence or rally",
+                  file=err)
+            return None
+        return [plan_file.plan]
+    sections = {MISSION_TYPE_MISSION: plan_file.plan, MISSION_TYPE_FENCE: plan_file.fence.to_plan(),
+                MISSION_TYPE_RALLY: plan_file.rally.to_plan()}
+    if plan_type in PLAN_TYPES:
+        return [sections[PLAN_TYPES[plan_type]]]
+    if plan_type == "all":
+        return list(sections.values())
+    return [plan for t, plan in sections.items() if t == MISSION_TYPE_MISSION or len(plan)]
 
 
 def main(config: CliConfig, *, out: IO[str] | None = None, err: IO[str] | None = None,
          clock: Callable[[], float] = time.monotonic) -> int:
     out = out or sys.stdout
     err = err or sys.stderr
-    plan_file = None
+    plans = None
     if config.action == "upload":
         assert config.file is not None
-        plan_file = _load_for_upload(config.file, err)
-        if plan_file is None:
+        plans = _plans_for_upload(config.file, config.plan_type, err)
+        if plans is None:
             return EXIT_BAD_INPUT
     param_file = None
     if config.action == "param":
@@ -779,8 +656,8 @@ def main(config: CliConfig, *, out: IO[str] | None = None, err: IO[str] | None =
         log.info("vehicle: system %d", session.target_system)
         try:
             if config.action == "upload":
-                assert plan_file is not None
-                return do_upload(session, config, plan_file, out, err)
+                assert plans is not None
+                return do_upload(session, config, plans, out, err)
             if config.action == "param":
                 return param_cli.do_param(session, config, param_file, out, err)
             actions = {"download": do_download, "clear": do_clear, "arm": do_arm, "disarm": do_disarm,

@@ -68,6 +68,11 @@ class FlightProfile:
     terrain_quantile: float  # the threshold payoff's normalisation (1.0 = the map's peak, the paper)
     information_sigma_m: float  # the information payoff counts a cell one half at this accuracy
     hazard_margin_m: float  # no route nearer a hazard; ~2 x the position error expected here
+    # The position error expected here, 1 sigma (m): routes keep FENCE_SIGMA x this from geofences
+    # (autopilot.envelope.planning_margin_m). Toy 1 m and survey 5 m (the ~5 m RMSE measured on
+    # the harbour runs, half their hazard margin); regional 0: not measured there, the live
+    # estimate's sigma is used alone.
+    position_sigma_m: float
     hazard_soft_m: float  # a soft cost beyond it, over this width
     replan_spread_m: float  # replan over informative terrain when the 2-sigma spread exceeds this
 
@@ -86,7 +91,7 @@ PROFILES: dict[str, FlightProfile] = {
         particles=200, map_sigma_m=0.0, map_error_length_cells=0.0, compass_sigma_deg=0.0, compass_bias_sigma_deg=0.0,
         sonar_sigma_m=0.5,
         planner_payoff="threshold", terrain_quantile=1.0, information_sigma_m=1.0,
-        hazard_margin_m=2.0, hazard_soft_m=2.0, replan_spread_m=4.0,
+        hazard_margin_m=2.0, hazard_soft_m=2.0, replan_spread_m=4.0, position_sigma_m=1.0,
     ),
     "regional": FlightProfile(
         kind="regional", dt_s=1.0, calibration_s=60.0, cruise_speed_m_s=1.5, lookahead_m=400.0,
@@ -95,7 +100,7 @@ PROFILES: dict[str, FlightProfile] = {
         particles=200, map_sigma_m=0.0, map_error_length_cells=0.0, compass_sigma_deg=0.0, compass_bias_sigma_deg=0.0,
         sonar_sigma_m=0.5,
         planner_payoff="threshold", terrain_quantile=1.0, information_sigma_m=300.0,
-        hazard_margin_m=0.0, hazard_soft_m=0.0, replan_spread_m=3000.0,
+        hazard_margin_m=0.0, hazard_soft_m=0.0, replan_spread_m=3000.0, position_sigma_m=0.0,
     ),
     # Harbour surveys. 10 Hz keeps a 30-minute flight affordable; two minutes at rest bring the
     # gyro bias residual to ~0.0013 rad/s (Table 1 at 10 Hz); 1.5 m/s is the LAUV's cruise. The
@@ -113,7 +118,7 @@ PROFILES: dict[str, FlightProfile] = {
         particles=10000, map_sigma_m=0.45, map_error_length_cells=2.0, compass_sigma_deg=2.0, compass_bias_sigma_deg=2.0,
         sonar_sigma_m=0.2,
         planner_payoff="information", terrain_quantile=0.95, information_sigma_m=10.0,
-        hazard_margin_m=10.0, hazard_soft_m=20.0, replan_spread_m=30.0,
+        hazard_margin_m=10.0, hazard_soft_m=20.0, replan_spread_m=30.0, position_sigma_m=5.0,
     ),
 }
 _BUILTIN_KINDS = {"toy": "toy", "salish-sea": "regional"}

@@ -101,6 +101,26 @@ class MavlinkUdpLink:
         self.tx_packets += 1
         return True
 
+    def send_raw(self, data: bytes) -> bool:
+        """Send bytes as they are (a test's malformed or replayed frames); False without a peer."""
+        if self.peer is None:
+            return False
+        try:
+            self._sock.sendto(data, self.peer)
+        except OSError as exc:
+            log.debug("send to %s failed: %s", self.peer, exc)
+            return False
+        return True
+
+    @property
+    def packer(self) -> mavlink.MAVLink:
+        """The MAVLink instance our frames are packed with (its ids, sequence and signing)."""
+        return self._packer
+
+    @property
+    def socket(self) -> socket.socket:
+        return self._sock
+
     def receive(self, timeout_s: float) -> list[mavlink.MAVLink_message]:
         """Messages of every datagram that arrives within ``timeout_s`` (at least one wait)."""
         try:

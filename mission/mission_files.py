@@ -13,6 +13,15 @@ seq = INDEX - 1. Writers put the given home (the vehicle's HOME_POSITION on down
 ``plannedHomePosition``; without one, WPL line 0 is all zeros and ``plannedHomePosition`` is the
 first global position of the plan at altitude 0 (QGroundControl needs some point to centre on).
 
+**Fences and rally points.** A ``.plan`` also has ``geoFence`` (``polygons``: ``{inclusion,
+polygon: [[lat, lon], ...], version: 1}``, ``circles``: ``{inclusion, circle: {center: [lat, lon],
+radius}, version: 1}``, optional ``breachReturn [lat, lon, alt]``, version 2) and ``rallyPoints``
+(``points: [[lat, lon, alt], ...]``, version 2), QGroundControl's field names; they are read into
+:class:`~mission.fence.Geofence` / :class:`~mission.fence.RallyPlan` (``PlanFile.fence`` /
+``PlanFile.rally``) and written from them. A WPL file read or written for a FENCE or RALLY plan
+has no home line: its items are numbered from 0, as MAVProxy's ``fence save`` / ``rally save``
+write them and its ``fence load`` reads them.
+
 **Numbers.** Latitude/longitude are written from the degE7 integers exactly (7 decimals), local
 x/y from the m * 1e4 integers (4 decimals), params and z as the shortest text of their float32;
 so write -> read -> wire is the identity. NaN parameters are ``nan`` in WPL and ``null`` in JSON
@@ -43,6 +52,7 @@ from typing import Any, Literal
 import numpy as np
 
 from mission.bounded_json import InputLimitError, loads_bounded, read_file_bounded
+from mission.fence import FenceCircle, FencePolygon, FenceReturnPoint, Geofence, RallyPlan, RallyPoint
 from mission.mission_items import (
     DEG_E7,
     FRAME_GLOBAL,
@@ -50,6 +60,8 @@ from mission.mission_items import (
     GLOBAL_FRAMES,
     LOCAL_SCALE,
     CMD_NAV_WAYPOINT,
+    MISSION_TYPE_MISSION,
+    PLAN_MISSION_TYPES,
     GeoPosition,
     ItemConversionError,
     MissionPlan,
@@ -89,13 +101,22 @@ class MissionFileError(ValueError):
 
 @dataclass(frozen=True, kw_only=True)
 class PlanFile:
-    """What a mission file holds: the plan, its planned home, and what we do not upload."""
+    """What a mission file holds: the plan (of the type the file was read for), its planned home,
+    and a ``.plan``'s fence and rally points (empty when the sections are empty or absent)."""
 
     plan: MissionPlan
     home: GeoPosition | None = None
     format: FileFormat = "plan"
-    fence_shapes: int = 0  # .plan geoFence polygons + circles (this vehicle has no fences)
-    rally_points: int = 0
+    fence: Geofence = Geofence()
+    rally: RallyPlan = RallyPlan()
+
+    @property
+    def fence_shapes(self) -> int:
+        return len(self.fence)
+
+    @property
+    def rally_points(self) -> int:
+        return len(self.rally)
 
 
 # --- number formatting ------------------------------------------------------------------------------
@@ -177,8 +198,11 @@ def _check_lat_lon(frame: int, lat: float, lon: float, fail) -> None:
             fail(1, f"longitude {lon:g} outside -180..180")
 
 
-def read_wpl(text: str, *, source: str = "<wpl>") -> PlanFile:
-    """Parse a QGC WPL 110 file (line 0 = home, see the module docstring)."""
+def read_wpl(text: str, *, source: str = "<wpl>", mission_type: int = MISSION_TYPE_MISSION) -> PlanFile:
+    """Parse a QGC WPL 110 file (line 0 = home for a MISSION plan; no home line for FENCE / RALLY)."""
+    if mission_type not in PLAN_MISSION_TYPES:
+        raise ValueError(f"mission_type must be 0, 1 or 2, got {mission_type}")
+    has_home = mission_type == MISSION_TYPE_MISSION
     lines = text.lstrip("\ufeff").splitlines()
     if not lines or not re.fullmatch(r"QGC WPL 110\s*", lines[0]):
         got = lines[0][:40] if lines else "an empty file"
@@ -216,7 +240,7 @@ def read_wpl(text: str, *, source: str = "<wpl>") -> PlanFile:
             x, y = legacy_xy_to_int(frame, x_f, y_f)
         except ItemConversionError as exc:
             fail(0 if exc.result == 10 else 1, str(exc))
-        if index == 0:
+        if index == 0 and has_home:
             if command != CMD_NAV_WAYPOINT or frame not in GLOBAL_FRAMES:
                 raise MissionFileError(
                     source, f"line {line_no}",
@@ -224,20 +248,24 @@ def read_wpl(text: str, *, source: str = "<wpl>") -> PlanFile:
                     f"frame {sorted(GLOBAL_FRAMES)}, got command {command} frame {frame}", field="COMMAND/FRAME")
             home = GeoPosition(lat_deg=x / DEG_E7, lon_deg=y / DEG_E7, depth_m=-z + 0.0, frame=frame)
         else:
-            items.append(WireItem(seq=index - 1, frame=frame, command=command, current=current, autocontinue=autocontinue,
-                                  param1=params[0], param2=params[1], param3=params[2], param4=params[3],
-                                  x=x, y=y, z=z))
+            items.append(WireItem(seq=index - 1 if has_home else index, frame=frame, command=command, current=current,
+                                  autocontinue=autocontinue, param1=params[0], param2=params[1], param3=params[2],
+                                  param4=params[3], x=x, y=y, z=z, mission_type=mission_type))
         expected_index += 1
     if len(items) > 65535:
         raise MissionFileError(source, f"line {len(lines)}", f"{len(items)} items, at most 65535")
-    plan = MissionPlan(items=tuple(item_from_wire(w) for w in items))
+    plan = MissionPlan(items=tuple(item_from_wire(w) for w in items), mission_type=mission_type)
     return PlanFile(plan=plan, home=home, format="wpl")
 
 
 def write_wpl(plan: MissionPlan, home: GeoPosition | None = None) -> str:
-    """QGC WPL 110 text: line 0 = ``home`` (zeros if None), then the items."""
+    """QGC WPL 110 text: line 0 = ``home`` (zeros if None), then the items; a FENCE or RALLY
+    plan has no home line (MAVProxy's ``fence save`` / ``rally save`` form)."""
     out = [WPL_HEADER]
-    if home is not None:
+    first = 1
+    if plan.mission_type != MISSION_TYPE_MISSION:
+        first = 0
+    elif home is not None:
         hx, hy, hz = home.xyz
         out.append("\t".join(["0", "1", str(home.frame), str(CMD_NAV_WAYPOINT), "0", "0", "0", "0",
                               _fmt_scaled(hx, 7), _fmt_scaled(hy, 7), _fmt_f32(hz), "1"]))
@@ -246,7 +274,7 @@ def write_wpl(plan: MissionPlan, home: GeoPosition | None = None) -> str:
                               "0.0000000", "0.0000000", "0", "1"]))
     for w in plan.wire_items:
         out.append("\t".join([
-            str(w.seq + 1), "0", str(w.frame), str(w.command),
+            str(w.seq + first), "0", str(w.frame), str(w.command),
             *(_fmt_f32(p) for p in w.params),
             _fmt_xy(w.frame, w.x), _fmt_xy(w.frame, w.y), _fmt_f32(w.z), "1" if w.autocontinue else "0",
         ]))
@@ -375,18 +403,121 @@ def read_qgc_plan(text: str, *, source: str = "<plan>") -> PlanFile:
 
         _check_lat_lon(FRAME_GLOBAL, lat, lon, fail_home)
         home = GeoPosition(lat_deg=lat, lon_deg=lon, depth_m=0.0 if math.isnan(alt) else -alt + 0.0, frame=FRAME_GLOBAL)
-    fence = root.get("geoFence") or {}
-    fence = _json_object(source, "geoFence", fence)
-    fence_shapes = len(_json_list(source, "geoFence.polygons", fence.get("polygons", [])))
-    fence_shapes += len(_json_list(source, "geoFence.circles", fence.get("circles", [])))
-    rally = _json_object(source, "rallyPoints", root.get("rallyPoints") or {})
-    rally_points = len(_json_list(source, "rallyPoints.points", rally.get("points", [])))
+    fence = _read_geofence(source, root.get("geoFence"))
+    rally = _read_rally(source, root.get("rallyPoints"))
     plan = MissionPlan(items=tuple(item_from_wire(w) for w in items))
-    return PlanFile(plan=plan, home=home, format="plan", fence_shapes=fence_shapes, rally_points=rally_points)
+    return PlanFile(plan=plan, home=home, format="plan", fence=fence, rally=rally)
 
 
-def write_qgc_plan(plan: MissionPlan, home: GeoPosition | None = None) -> str:
-    """A QGroundControl .plan (file version 1, mission version 2) with SimpleItems."""
+def _json_lat_lon(source: str, path: str, value: Any, *, with_alt: bool) -> tuple[float, float, float]:
+    """[lat, lon] or [lat, lon, alt] (alt NaN if absent and not required)."""
+    pair = _json_list(source, path, value)
+    want = 3 if with_alt else 2
+    if len(pair) != want:
+        shape = "[lat, lon, alt]" if with_alt else "[lat, lon]"
+        raise MissionFileError(source, path, f"must be {shape}, got {len(pair)} entries")
+    lat = _json_number(source, f"{path}[0]", pair[0])
+    lon = _json_number(source, f"{path}[1]", pair[1])
+    alt = _json_number(source, f"{path}[2]", pair[2]) if with_alt else math.nan
+
+    def fail(which: int, why: str) -> None:
+        raise MissionFileError(source, f"{path}[{which}]", why)
+
+    _check_lat_lon(FRAME_GLOBAL, lat, lon, fail)
+    return lat, lon, alt
+
+
+def _json_bool(source: str, path: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise MissionFileError(source, path, f"must be true or false, got {_show(value)}")
+    return value
+
+
+def _section_version(source: str, path: str, section: dict, expected: int, has_content: bool) -> None:
+    if "version" not in section and not has_content:
+        return
+    version = _json_int(source, f"{path}.version", section.get("version"), 0, 1000)
+    if version != expected:
+        raise MissionFileError(source, f"{path}.version",
+                               f"unsupported version {version} (QGroundControl writes {expected}, and ignores "
+                               f"older sections)")
+
+
+def _read_geofence(source: str, raw: Any) -> Geofence:
+    if raw is None:
+        return Geofence()
+    section = _json_object(source, "geoFence", raw)
+    raw_polygons = _json_list(source, "geoFence.polygons", section.get("polygons", []))
+    raw_circles = _json_list(source, "geoFence.circles", section.get("circles", []))
+    _section_version(source, "geoFence", section, PLAN_GEOFENCE_VERSION,
+                     bool(raw_polygons or raw_circles or "breachReturn" in section))
+    polygons = []
+    for i, raw_poly in enumerate(raw_polygons):
+        base = f"geoFence.polygons[{i}]"
+        poly = _json_object(source, base, raw_poly)
+        inclusion = _json_bool(source, f"{base}.inclusion", poly.get("inclusion"))
+        raw_vertices = _json_list(source, f"{base}.polygon", poly.get("polygon"))
+        vertices = [_json_lat_lon(source, f"{base}.polygon[{k}]", v, with_alt=False)[:2]
+                    for k, v in enumerate(raw_vertices)]
+        try:
+            polygons.append(FencePolygon(vertices=tuple(vertices), inclusion=inclusion))
+        except ValueError as exc:
+            raise MissionFileError(source, f"{base}.polygon", str(exc)) from None
+    circles = []
+    for i, raw_circle in enumerate(raw_circles):
+        base = f"geoFence.circles[{i}]"
+        entry = _json_object(source, base, raw_circle)
+        inclusion = _json_bool(source, f"{base}.inclusion", entry.get("inclusion"))
+        circle = _json_object(source, f"{base}.circle", entry.get("circle"))
+        lat, lon, _ = _json_lat_lon(source, f"{base}.circle.center", circle.get("center"), with_alt=False)
+        radius = _json_number(source, f"{base}.circle.radius", circle.get("radius"))
+        if not radius > 0:
+            raise MissionFileError(source, f"{base}.circle.radius", f"must be > 0 m, got {_show(circle.get('radius'))}")
+        circles.append(FenceCircle(center_lat_deg=lat, center_lon_deg=lon, radius_m=radius, inclusion=inclusion))
+    return_point = None
+    if section.get("breachReturn") is not None:
+        lat, lon, alt = _json_lat_lon(source, "geoFence.breachReturn", section["breachReturn"], with_alt=True)
+        return_point = FenceReturnPoint(lat_deg=lat, lon_deg=lon, depth_m=0.0 - alt)
+    return Geofence(polygons=tuple(polygons), circles=tuple(circles), return_point=return_point)
+
+
+def _read_rally(source: str, raw: Any) -> RallyPlan:
+    if raw is None:
+        return RallyPlan()
+    section = _json_object(source, "rallyPoints", raw)
+    raw_points = _json_list(source, "rallyPoints.points", section.get("points", []))
+    _section_version(source, "rallyPoints", section, PLAN_RALLY_VERSION, bool(raw_points))
+    points = []
+    for i, raw_point in enumerate(raw_points):
+        lat, lon, alt = _json_lat_lon(source, f"rallyPoints.points[{i}]", raw_point, with_alt=True)
+        points.append(RallyPoint(lat_deg=lat, lon_deg=lon, depth_m=0.0 - alt))
+    return RallyPlan(points=tuple(points))
+
+
+def _deg7(value: float) -> float:
+    """Degrees as the degE7 integer the wire carries would write them (7 decimals, exact)."""
+    return round(float(value), 7)
+
+
+def _geofence_json(fence: Geofence) -> dict:
+    doc: dict[str, Any] = {
+        "circles": [{"circle": {"center": [_deg7(c.center_lat_deg), _deg7(c.center_lon_deg)],
+                                "radius": _json_f32(c.radius_m)},
+                     "inclusion": c.inclusion, "version": 1} for c in fence.circles],
+        "polygons": [{"inclusion": p.inclusion, "polygon": [[_deg7(lat), _deg7(lon)] for lat, lon in p.vertices],
+                      "version": 1} for p in fence.polygons],
+        "version": PLAN_GEOFENCE_VERSION,
+    }
+    if fence.return_point is not None:
+        rp = fence.return_point
+        doc["breachReturn"] = [_deg7(rp.lat_deg), _deg7(rp.lon_deg), _json_f32(0.0 - rp.depth_m)]
+    return doc
+
+
+def write_qgc_plan(plan: MissionPlan, home: GeoPosition | None = None, *, fence: Geofence | None = None,
+                   rally: RallyPlan | None = None) -> str:
+    """A QGroundControl .plan (file version 1, mission version 2) with SimpleItems, and the
+    ``geoFence`` / ``rallyPoints`` sections from ``fence`` / ``rally`` (empty if None)."""
     items = []
     for w in plan.wire_items:
         params = [_json_f32(v) for v in w.params]
@@ -407,7 +538,7 @@ def write_qgc_plan(plan: MissionPlan, home: GeoPosition | None = None) -> str:
         planned_home = [first.x / DEG_E7, first.y / DEG_E7, 0] if first is not None else [0, 0, 0]
     doc = {
         "fileType": "Plan",
-        "geoFence": {"circles": [], "polygons": [], "version": PLAN_GEOFENCE_VERSION},
+        "geoFence": _geofence_json(fence or Geofence()),
         "groundStation": "lauv-mission",
         "mission": {
             "cruiseSpeed": 1,
@@ -418,7 +549,9 @@ def write_qgc_plan(plan: MissionPlan, home: GeoPosition | None = None) -> str:
             "vehicleType": MAV_TYPE_SUBMARINE,
             "version": PLAN_MISSION_VERSION,
         },
-        "rallyPoints": {"points": [], "version": PLAN_RALLY_VERSION},
+        "rallyPoints": {"points": [[_deg7(p.lat_deg), _deg7(p.lon_deg), _json_f32(0.0 - p.depth_m)]
+                                   for p in (rally or RallyPlan()).points],
+                        "version": PLAN_RALLY_VERSION},
         "version": PLAN_FILE_VERSION,
     }
     return json.dumps(doc, indent=4, allow_nan=False) + "\n"
@@ -435,18 +568,21 @@ def sniff_format(text: str) -> FileFormat | None:
     return None
 
 
-def parse_mission_text(text: str, *, source: str) -> PlanFile:
+def parse_mission_text(text: str, *, source: str, mission_type: int = MISSION_TYPE_MISSION) -> PlanFile:
+    """``mission_type``: what a WPL file holds (a .plan says so itself: ``plan``, ``fence``, ``rally``)."""
     fmt = sniff_format(text)
     if fmt == "wpl":
-        return read_wpl(text, source=source)
+        return read_wpl(text, source=source, mission_type=mission_type)
     if fmt == "plan":
         return read_qgc_plan(text, source=source)
     raise MissionFileError(source, "line 1", "neither a QGC WPL 110 file (first line 'QGC WPL 110') nor a "
                                              "QGroundControl .plan (JSON object)")
 
 
-def read_mission_file(path: str | os.PathLike[str], *, max_bytes: int = MAX_FILE_BYTES) -> PlanFile:
-    """Read a .plan or QGC WPL file, recognised by content (not by extension).
+def read_mission_file(path: str | os.PathLike[str], *, max_bytes: int = MAX_FILE_BYTES,
+                      mission_type: int = MISSION_TYPE_MISSION) -> PlanFile:
+    """Read a .plan or QGC WPL file, recognised by content (not by extension); ``mission_type``
+    says what a WPL file's items are (FENCE / RALLY files have no home line).
 
     Every failure is a MissionFileError: unreadable, not a regular file, more than ``max_bytes``,
     not UTF-8, malformed (see the module docstring's bounds)."""
@@ -462,7 +598,7 @@ def read_mission_file(path: str | os.PathLike[str], *, max_bytes: int = MAX_FILE
     except UnicodeDecodeError as exc:
         line = data[: exc.start].count(b"\n") + 1
         raise MissionFileError(source, f"line {line}", "not UTF-8 text") from None
-    return parse_mission_text(text, source=source)
+    return parse_mission_text(text, source=source, mission_type=mission_type)
 
 
 def format_for_path(path: str | os.PathLike[str]) -> FileFormat:
@@ -471,10 +607,21 @@ def format_for_path(path: str | os.PathLike[str]) -> FileFormat:
 
 
 def write_mission_file(path: str | os.PathLike[str], plan: MissionPlan, home: GeoPosition | None = None,
-                       fmt: FileFormat | None = None) -> None:
-    """Write atomically (temporary file in the same directory, fsync, rename): never half a file."""
+                       fmt: FileFormat | None = None, *, fence: Geofence | None = None,
+                       rally: RallyPlan | None = None) -> None:
+    """Write atomically (temporary file in the same directory, fsync, rename): never half a file.
+
+    A WPL file holds ``plan`` only (of any mission type); a .plan holds a MISSION ``plan`` with
+    ``fence`` and ``rally`` in their sections."""
     fmt = fmt or format_for_path(path)
-    write_text_atomically(path, write_qgc_plan(plan, home) if fmt == "plan" else write_wpl(plan, home))
+    if fmt == "plan":
+        if plan.mission_type != MISSION_TYPE_MISSION:
+            raise ValueError("a .plan's mission section holds a MISSION plan; pass fences and rally points "
+                             "as fence= / rally=")
+        text = write_qgc_plan(plan, home, fence=fence, rally=rally)
+    else:
+        text = write_wpl(plan, home)
+    write_text_atomically(path, text)
 
 
 def write_text_atomically(path: str | os.PathLike[str], text: str, *, temp_prefix: str | None = None) -> None:

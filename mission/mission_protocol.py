@@ -32,7 +32,11 @@ Spec rules implemented (mavlink-devguide ``services/mission.md``; see ``docs/mis
   runs get MISSION_ACK DENIED; its items and MISSION_ACKs are ignored (logged). Nothing but the
   owner's messages changes the upload, so the plan stored and ACKed is only ever the owner's.
   Downloads are served to anyone at any time from a per-requester snapshot of the plan taken at
-  MISSION_REQUEST_LIST, so a download that overlaps an upload is never a mix of two plans.
+  MISSION_REQUEST_LIST, so a download that overlaps an upload is never a mix of two plans;
+- MISSION, FENCE and RALLY are separate plans (one per ``mission_type``), each replaced
+  atomically by its own uploads; a type is stored when the vehicle gives a validator for it
+  (else its uploads are UNSUPPORTED and its download is empty). One upload at a time, whatever its
+  type; MISSION_CLEAR_ALL with MAV_MISSION_TYPE_ALL clears every stored plan.
 
 pymavlink 2.4.50's common dialect predates MISSION_ACK.opaque_id, MISSION_COUNT.opaque_id and
 MISSION_CURRENT.mission_id (MAVLink 2 extension fields). :func:`mission_ack_message`,
@@ -261,6 +265,7 @@ class UploadFailed:
     source_component: int
     peer: object | None = None
     source_address: Address | None = None
+    mission_type: int = MISSION_TYPE_MISSION
 
     @property
     def name(self) -> str:
@@ -392,15 +397,24 @@ class VehicleMissionServer:
         plan: MissionPlan = EMPTY_PLAN,
         timeouts: MissionTimeouts = MissionTimeouts(),
         on_plan_accepted: Callable[[PlanAccepted], None] | None = None,
+        fence_validator: PlanValidator | None = None,
+        rally_validator: PlanValidator | None = None,
     ) -> None:
         if plan.mission_type != MISSION_TYPE_MISSION:
-            raise ValueError("the vehicle stores MISSION plans only")
+            raise ValueError("plan must be a MISSION plan (load FENCE and RALLY plans with load_plan)")
         self.sysid = sysid
         self.compid = compid
-        self._validator = validator
+        # A mission type is stored iff it has a validator; the others are answered as before
+        # (upload UNSUPPORTED, download empty) so a GCS never hangs on them.
+        self._validators: dict[int, PlanValidator] = {MISSION_TYPE_MISSION: validator}
+        if fence_validator is not None:
+            self._validators[MISSION_TYPE_FENCE] = fence_validator
+        if rally_validator is not None:
+            self._validators[MISSION_TYPE_RALLY] = rally_validator
         self._timeouts = timeouts
         self._on_plan_accepted = on_plan_accepted
-        self._plan = plan
+        self._plans: dict[int, MissionPlan] = {t: _empty_plan(t) for t in self._validators}
+        self._plans[MISSION_TYPE_MISSION] = plan
         self._current_seq = 0
         self._upload: _Upload | None = None
         # Both expire after session_expiry_s; their number is bounded by the senders the
@@ -421,17 +435,32 @@ class VehicleMissionServer:
     # --- state ------------------------------------------------------------------------------------
     @property
     def validator(self) -> PlanValidator:
-        return self._validator
+        """The MISSION plan's checks (:meth:`set_validator` for the other types)."""
+        return self._validators[MISSION_TYPE_MISSION]
 
     @validator.setter
     def validator(self, validator: PlanValidator) -> None:
         """Replace the checks (e.g. after PLN_CLEARANCE changed); a running upload uses the new ones."""
-        self._validator = validator
+        self._validators[MISSION_TYPE_MISSION] = validator
+
+    def set_validator(self, mission_type: int, validator: PlanValidator) -> None:
+        """Replace the checks of a stored mission type (not a way to start storing one)."""
+        if mission_type not in self._validators:
+            raise ValueError(f"{mission_type_name(mission_type)} plans are not stored by this server")
+        self._validators[mission_type] = validator
+
+    @property
+    def stored_types(self) -> frozenset[int]:
+        return frozenset(self._validators)
 
     @property
     def plan(self) -> MissionPlan:
         """The accepted MISSION plan (never a partial upload)."""
-        return self._plan
+        return self._plans[MISSION_TYPE_MISSION]
+
+    def plan_of(self, mission_type: int) -> MissionPlan:
+        """The accepted plan of ``mission_type`` (an empty one for a type not stored)."""
+        return self._plans.get(mission_type) or _empty_plan(mission_type)
 
     @property
     def current_seq(self) -> int:
@@ -460,21 +489,24 @@ class VehicleMissionServer:
 
     def set_current(self, seq: int) -> str | None:
         """Make ``seq`` the current item; None if done, else why not (for a STATUSTEXT)."""
-        if not isinstance(seq, int) or not 0 <= seq < len(self._plan):
-            return f"mission item {seq} does not exist (plan has {len(self._plan)} items)"
+        plan = self.plan
+        if not isinstance(seq, int) or not 0 <= seq < len(plan):
+            return f"mission item {seq} does not exist (plan has {len(plan)} items)"
         self._current_seq = seq
         return None
 
     def load_plan(self, plan: MissionPlan) -> Verdict:
-        """Install a stored plan (e.g. at start) if it validates; no event, no callback."""
-        if plan.mission_type != MISSION_TYPE_MISSION:
-            return Verdict(UNSUPPORTED, reason="the vehicle stores MISSION plans only")
-        verdict = self._validator.check_count(len(plan), plan.mission_type)
+        """Install a stored plan of its mission type (e.g. at start) if it validates; no event, no callback."""
+        validator = self._validators.get(plan.mission_type)
+        if validator is None:
+            return Verdict(UNSUPPORTED, reason=f"{mission_type_name(plan.mission_type)} plans are not stored")
+        verdict = validator.check_count(len(plan), plan.mission_type)
         if verdict.accepted:
-            verdict = self._validator.validate(plan.wire_items)
+            verdict = validator.validate(plan.wire_items)
         if verdict.accepted:
-            self._plan = plan
-            self._current_seq = 0
+            self._plans[plan.mission_type] = plan
+            if plan.mission_type == MISSION_TYPE_MISSION:
+                self._current_seq = 0
         return verdict
 
     def handles(self, msg: mavlink.MAVLink_message) -> bool:
@@ -543,30 +575,35 @@ class VehicleMissionServer:
             reason = f"upload by {up.owner} in progress"
             log.info("mission upload from %s refused: %s", sender, reason)
             return Step((self._ack(sender, peer, DENIED, mission_type),),
-                        (UploadFailed(DENIED, reason, sender.system, sender.component, peer, sender.address),))
+                        (UploadFailed(DENIED, reason, sender.system, sender.component, peer, sender.address,
+                                      mission_type),))
         # The same ground station starting again restarts from item 0: continuing a partial upload
         # could mix two plans if it changed the mission in between.
         self._upload = None
         self._downloads.pop(sender, None)
         self._finished.pop(sender, None)
-        verdict = self._validator.check_count(count, mission_type)
+        validator = self._validators.get(mission_type)
+        if validator is None:
+            verdict = Verdict(UNSUPPORTED, reason=f"{mission_type_name(mission_type)} plans are not supported")
+        else:
+            verdict = validator.check_count(count, mission_type)
         if not verdict.accepted:
             log.info("mission upload of %d %s items refused: %s", count, mission_type_name(mission_type), verdict)
             return Step((self._ack(sender, peer, verdict.result, mission_type),),
                         (UploadFailed(verdict.result, str(verdict), sender.system, sender.component, peer,
-                                      sender.address),))
+                                      sender.address, mission_type),))
         if count == 0:  # an empty upload is a clear
             return self._replace(MissionPlan(mission_type=mission_type), sender, peer, now_s, count=0)
         up = _Upload(owner=sender, peer=peer, mission_type=mission_type, count=count)
         self._upload = up
-        log.info("mission upload of %d items from %s", count, sender)
+        log.info("mission upload of %d %s items from %s", count, mission_type_name(mission_type), sender)
         return Step((self._request(up, now_s),))
 
     def _on_item(self, msg, sender: Sender, now_s: float, peer) -> Step:
         up = self._upload
         seq = int(msg.seq)
         if up is None or up.owner != sender:
-            step = self._after_upload_item(sender, seq, peer)
+            step = self._after_upload_item(sender, seq, _mission_type(msg), peer)
             if up is not None and not step.messages:
                 return self._ignored(up, sender, f"item {seq}")
             return step
@@ -587,7 +624,7 @@ class VehicleMissionServer:
         up.retries = 0
         if len(up.items) < up.count:
             return Step((self._request(up, now_s),))
-        verdict = self._validator.validate(up.items)
+        verdict = self._validators[up.mission_type].validate(up.items)
         if not verdict.accepted:
             log.info("mission upload from %s refused: %s", sender, verdict)
             return self._end_upload(up, verdict.result, now_s, reason=str(verdict))
@@ -599,11 +636,11 @@ class VehicleMissionServer:
         self._upload = None
         return self._replace(plan, sender, peer or up.peer, now_s, count=up.count)
 
-    def _after_upload_item(self, sender: Sender, seq: int, peer) -> Step:
+    def _after_upload_item(self, sender: Sender, seq: int, mission_type: int, peer) -> Step:
         """An item outside the sender's own upload: a re-sent final item gets the final ACK again,
         from the memo of THAT sender's last upload (never another's, even with the same ids)."""
         done = self._finished.get(sender)
-        if done is None:
+        if done is None or done.mission_type != mission_type:
             return NOTHING  # stray (late duplicate, or an upload we never started): ignore
         if done.result == ACCEPTED and seq == done.count - 1:
             return Step((self._ack(sender, peer, ACCEPTED, done.mission_type, done.opaque_id),))
@@ -617,16 +654,18 @@ class VehicleMissionServer:
                                              now_s + self._timeouts.session_expiry_s)
         return Step((self._ack(up.owner, up.peer, result, up.mission_type),),
                     (UploadFailed(None if timed_out else result, reason, up.owner.system, up.owner.component, up.peer,
-                                  up.owner.address),))
+                                  up.owner.address, up.mission_type),))
 
     def _replace(self, plan: MissionPlan, sender: Sender, peer, now_s: float, *, count: int) -> Step:
-        previous = self._plan
-        self._plan = plan
-        self._current_seq = 0
+        previous = self._plans[plan.mission_type]
+        self._plans[plan.mission_type] = plan
+        if plan.mission_type == MISSION_TYPE_MISSION:
+            self._current_seq = 0
         self._finished[sender] = _Finished(count, ACCEPTED, plan.mission_type, plan.opaque_id,
                                            now_s + self._timeouts.session_expiry_s)
         event = PlanAccepted(plan, previous, sender.system, sender.component, peer, sender.address)
-        log.info("mission plan of %d items accepted from %s (opaque_id 0x%08x)", len(plan), sender, plan.opaque_id)
+        log.info("%s plan of %d items accepted from %s (opaque_id 0x%08x)", mission_type_name(plan.mission_type),
+                 len(plan), sender, plan.opaque_id)
         if self._on_plan_accepted is not None:
             try:
                 self._on_plan_accepted(event)
@@ -635,7 +674,7 @@ class VehicleMissionServer:
         return Step((self._ack(sender, peer, ACCEPTED, plan.mission_type, plan.opaque_id),), (event,))
 
     def _snapshot(self, mission_type: int) -> MissionPlan:
-        return self._plan if mission_type == MISSION_TYPE_MISSION else _empty_plan(mission_type)
+        return self.plan_of(mission_type)
 
     def _on_request_list(self, msg, sender: Sender, now_s: float, peer) -> Step:
         mission_type = _mission_type(msg)
@@ -644,14 +683,14 @@ class VehicleMissionServer:
         if up is not None and up.owner == sender:  # the uploader changed its mind
             self._upload = None
             events = (UploadFailed(CANCELLED, "superseded by a download", sender.system, sender.component, peer,
-                                   sender.address),)
+                                   sender.address, up.mission_type),)
         if mission_type not in (MISSION_TYPE_MISSION, MISSION_TYPE_FENCE, MISSION_TYPE_RALLY):
             return Step((self._ack(sender, peer, UNSUPPORTED, mission_type),), events)
-        # FENCE and RALLY are not stored: an empty plan, so a GCS asking for them does not hang.
+        # A type not stored is an empty plan, so a GCS asking for it does not hang.
         # Anyone else may download meanwhile: from the accepted plan, never the partial upload.
         plan = self._snapshot(mission_type)
         self._downloads[sender] = _DownloadSession(plan, peer, now_s + self._timeouts.session_expiry_s)
-        opaque = plan.opaque_id if mission_type == MISSION_TYPE_MISSION else 0
+        opaque = plan.opaque_id if mission_type in self._validators else 0
         msg_out = mission_count_message(target_system=sender.system, target_component=sender.component,
                                         count=len(plan), mission_type=mission_type, opaque_id=opaque)
         return Step((Outgoing(msg_out, sender.system, sender.component, peer),), events)
@@ -697,16 +736,20 @@ class VehicleMissionServer:
         if up is not None and up.owner != sender:
             log.info("MISSION_CLEAR_ALL from %s refused: upload by %s in progress", sender, up.owner)
             return Step((self._ack(sender, peer, DENIED, mission_type),))
-        if mission_type in (MISSION_TYPE_MISSION, MISSION_TYPE_ALL):
+        if mission_type in self._validators or mission_type == MISSION_TYPE_ALL:
             self._upload = None
             self._downloads.pop(sender, None)
-            step = self._replace(EMPTY_PLAN, sender, peer, now_s, count=0)
-            if mission_type == MISSION_TYPE_ALL:  # the ACK echoes the type that was asked for
-                ack = self._ack(sender, peer, ACCEPTED, MISSION_TYPE_ALL, EMPTY_PLAN.opaque_id)
-                step = Step((ack,), step.events)
-            return step
+            if mission_type != MISSION_TYPE_ALL:
+                return self._replace(_empty_plan(mission_type), sender, peer, now_s, count=0)
+            # ALL: every stored plan, each its own PlanAccepted (so each is persisted); one ACK,
+            # echoing the type that was asked for.
+            events: tuple = ()
+            for stored in sorted(self._validators):
+                events += self._replace(_empty_plan(stored), sender, peer, now_s, count=0).events
+            ack = self._ack(sender, peer, ACCEPTED, MISSION_TYPE_ALL, EMPTY_PLAN.opaque_id)
+            return Step((ack,), events)
         if mission_type in (MISSION_TYPE_FENCE, MISSION_TYPE_RALLY):
-            return Step((self._ack(sender, peer, ACCEPTED, mission_type),))  # nothing stored, nothing to clear
+            return Step((self._ack(sender, peer, ACCEPTED, mission_type),))  # not stored, nothing to clear
         return Step((self._ack(sender, peer, UNSUPPORTED, mission_type),))
 
 

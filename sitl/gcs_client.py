@@ -1,30 +1,26 @@
-"""A minimal synchronous ground station: pymavlink's MAVLink 2 dialect over one UDP socket.
-
-It talks to the autopilot's ``udpin`` port from an OS-chosen loopback port, sends a GCS
-HEARTBEAT every second while it is polling, keeps the latest message of every type and every
-STATUSTEXT as a whole text (long ones arrive in 50-character chunks, put back together by
-:class:`mission.statustext.StatustextAssembler`, the same one ``lauv-mission`` uses), and
-offers the request/response patterns a GCS uses (command -> COMMAND_ACK, PARAM_* -> PARAM_VALUE,
-mission upload / download through the protocol's own
-:class:`mission.mission_protocol.GcsMissionClient`). Every wait has a timeout; nothing here
-loops unbounded.
+"""A synchronous ground station for the launcher and the tests: the project's one ground-station
+client, :class:`mission.gcs_session.Session` (heartbeats, whole STATUSTEXTs, bounded waits,
+mission operations; ``lauv-mission`` runs on it too) over a :class:`mission.mavlink_udp.MavlinkUdpLink`
+(the one datagram parser, MAVLink 2 signing), with the request/response patterns a test needs
+(command -> COMMAND_ACK, PARAM_* -> PARAM_VALUE, upload / download through the protocol's own
+:class:`mission.mission_protocol.GcsMissionClient`). It talks to the autopilot's ``udpin`` port from
+an OS-chosen loopback port. Every wait has a timeout; nothing here loops unbounded.
 """
 
 from __future__ import annotations
 
-import math
-import socket
 import time
 from collections import deque
 from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mission.gcs_session import Session
+from mission.link_url import LinkUrl
+from mission.mavlink_udp import MavlinkUdpLink
 from mission.mission_items import MissionPlan
 from mission.mission_protocol import GcsMissionClient, OperationResult, Step
 from mission.signing import SigningState
-from mission.statustext import StatustextAssembler
-from mission import hil_codec
 
 Message = mavlink.MAVLink_message
 
@@ -47,29 +43,47 @@ class GcsClient:
         signing_key: bytes | None = None,
     ) -> None:
         self.address = (host, port)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self._parser = hil_codec.new_parser()
         # MAVLink 2 signing (mission/signing.py): with a key every frame is signed and the
         # vehicle's frames are checked (unsigned / wrongly signed / replayed ones are dropped).
         self.signing = SigningState(signing_key)
-        self.signing.attach(self.mav)
-        self.signing.attach(self._parser)
+        self.link = MavlinkUdpLink(LinkUrl(scheme="udpout", host=host, port=port), sysid=sysid, compid=compid,
+                                   signing=self.signing)
+        self.session = Session(self.link, clock=time.monotonic, heartbeat_period_s=heartbeat_interval_s)
         self.target_system = target_system
         self.target_component = target_component
-        self.heartbeat_interval_s = heartbeat_interval_s
-        self.send_heartbeats = True
-        self.last_heartbeat_s = -math.inf
-        self.latest: dict[str, Message] = {}
-        # Whole texts (severity, text), in the order they completed; see _receive_once.
-        self.texts: list[tuple[int, str]] = []
-        self._assembler = StatustextAssembler()
+        self.latest: dict[str, Message] = {}  # by type name
         self.received: deque[Message] = deque(maxlen=20000)
         self.on_message: Callable[[Message], None] | None = None
+        self._unseen: deque[Message] = deque()  # received, not yet offered to a waiter
+
+    # The session's state under the names the tests use.
+    @property
+    def texts(self) -> list[tuple[int, str]]:
+        """Whole texts (severity, text), in the order they completed."""
+        return self.session.texts
+
+    @property
+    def send_heartbeats(self) -> bool:
+        return self.session.heartbeats
+
+    @send_heartbeats.setter
+    def send_heartbeats(self, on: bool) -> None:
+        self.session.heartbeats = bool(on)
+
+    @property
+    def last_heartbeat_s(self) -> float:
+        return self.session.last_heartbeat_s
+
+    @property
+    def mav(self) -> mavlink.MAVLink:
+        return self.link.packer
+
+    @property
+    def sock(self):
+        return self.link.socket
 
     def close(self) -> None:
-        self.sock.close()
+        self.link.close()
 
     def __enter__(self) -> GcsClient:
         return self
@@ -79,41 +93,30 @@ class GcsClient:
 
     # --- sending --------------------------------------------------------------------------------
     def send_raw(self, data: bytes) -> None:
-        self.sock.sendto(data, self.address)
+        self.link.send_raw(data)
 
     def send(self, msg: Message) -> None:
-        data = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        self.send_raw(data)
+        self.link.send(msg)
 
     def heartbeat(self) -> None:
-        self.send(mavlink.MAVLink_heartbeat_message(
-            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
-        self.last_heartbeat_s = time.monotonic()
+        self.session.send_heartbeat()
 
     # --- receiving ------------------------------------------------------------------------------
     def _receive_once(self, timeout_s: float) -> list[Message]:
-        if self.send_heartbeats and time.monotonic() - self.last_heartbeat_s >= self.heartbeat_interval_s:
-            self.heartbeat()
-        self.sock.settimeout(max(timeout_s, 1e-4))
-        try:
-            data, _ = self.sock.recvfrom(65535)
-        except (socket.timeout, BlockingIOError):
-            self._keep_texts(self._assembler.poll(time.monotonic()))  # a text whose end was lost
-            return []
-        msgs = hil_codec.parse_datagram(self._parser, data).messages
+        """The messages a waiter has not looked at yet: the rest of a batch a previous wait
+        stopped in (a link read returns every datagram waiting), else what arrives within
+        ``timeout_s``."""
+        if self._unseen:
+            msgs = list(self._unseen)
+            self._unseen.clear()
+            return msgs
+        msgs = self.session.pump(time.monotonic() + max(timeout_s, 1e-4))
         for msg in msgs:
             self.latest[msg.get_type()] = msg
             self.received.append(msg)
-            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
-                self._keep_texts(self._assembler.add_message(msg, now_s=time.monotonic()))
             if self.on_message is not None:
                 self.on_message(msg)
-        self._keep_texts(self._assembler.poll(time.monotonic()))
         return msgs
-
-    def _keep_texts(self, texts) -> None:
-        self.texts.extend((t.severity, t.text) for t in texts)
 
     def poll(self, duration_s: float) -> None:
         """Receive (and keep heartbeating) for ``duration_s``."""
@@ -128,8 +131,10 @@ class GcsClient:
             predicate = lambda m: m.get_type() == name  # noqa: E731
         deadline = time.monotonic() + timeout_s
         while (remaining := deadline - time.monotonic()) > 0:
-            for msg in self._receive_once(min(remaining, 0.2)):
+            msgs = self._receive_once(min(remaining, 0.2))
+            for i, msg in enumerate(msgs):
                 if predicate(msg):
+                    self._unseen.extendleft(reversed(msgs[i + 1:]))  # for the next wait
                     return msg
         raise GcsTimeout(f"no matching message within {timeout_s:g} s")
 
@@ -239,24 +244,7 @@ class GcsClient:
 
     def run_mission_operation(self, client: GcsMissionClient, first: Step, *, timeout_s: float = 60.0) -> OperationResult:
         """Drive ``client`` until its operation ends; cancelled (as TIMEOUT) after ``timeout_s``."""
-
-        def send(step: Step) -> None:
-            for out in step.messages:
-                self.send(out.message)
-
-        send(first)
-        deadline = time.monotonic() + timeout_s
-        while client.busy:
-            now = time.monotonic()
-            if now >= deadline:
-                send(client.cancel(now_s=now))
-                break
-            due = client.next_deadline_s if client.next_deadline_s is not None else now + 0.1
-            for msg in self._receive_once(max(min(due, deadline) - now, 1e-3)):
-                send(client.receive(msg, now_s=time.monotonic()))
-            send(client.poll(now_s=time.monotonic()))
-        assert client.result is not None
-        return client.result
+        return self.session.run_mission(client, first, cap_s=timeout_s)
 
     def upload_mission(self, plan: MissionPlan, *, timeout_s: float = 60.0) -> OperationResult:
         client = self.mission_client()

@@ -24,6 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from telemetry.schemas import (
+    FenceV1,
     HealthV1,
     MissionStateV1,
     NavEstimateV1,
@@ -239,12 +240,16 @@ def health_message(
     sim_retransmissions: int = 0,
     nav_diverged: bool = False,
     nis_mean: float = math.nan,
+    envelope: Any = None,
 ) -> HealthV1:
     """From a ``SensorHealth``-like record (imu, compass, pressure, gps, sonar, localised,
-    prearm_ok, motors), the link flags and the navigation filter's divergence state."""
+    prearm_ok, motors), the link flags, the navigation filter's divergence state and the safety
+    envelope's state (an ``autopilot.envelope.EnvelopeStatus``-like record, or None)."""
+    breached = tuple(getattr(envelope, "breached", ()) or ())
     failsafes = tuple(
         name for name, on in (("sim_lost", sim_lost), ("gcs_lost", gcs_lost), ("nav_diverged", nav_diverged)) if on
-    )
+    ) + tuple(f"envelope_{limit}" for limit in breached)
+    clearance = float(getattr(envelope, "fence_clearance_m", math.nan))
     return HealthV1(
         time_s=float(time_s),
         sim_link_ok=not sim_lost,
@@ -264,6 +269,36 @@ def health_message(
         sim_retransmissions=int(sim_retransmissions),
         diverged=bool(nav_diverged),
         nis_mean=float(nis_mean),
+        envelope_breached=breached,
+        envelope_predicted=tuple(getattr(envelope, "predicted", ()) or ()),
+        predicted_in_s=float(getattr(envelope, "predicted_in_s", math.nan)),
+        fence_enabled=bool(getattr(envelope, "fence_enabled", False)),
+        fence_breach_count=int(getattr(envelope, "breach_count", 0)),
+        fence_clearance_m=clearance if math.isfinite(clearance) else math.nan,
+        fence_weight_outside=float(getattr(envelope, "weight_outside", math.nan)) if math.isfinite(clearance)
+        else math.nan,
+    )
+
+
+def fence_message(fence: Any, *, time_s: float, enabled: bool, max_depth_m: float | None, margin_m: float,
+                  radius_circle: int = -1) -> FenceV1:
+    """From a ``LocalGeofence``-like record (its four tuples of shapes), or None for none."""
+    def rings(polys) -> tuple:
+        return tuple(tuple((float(e), float(n)) for e, n in np.asarray(p, dtype=float).reshape(-1, 2)) for p in polys)
+
+    def circles(cs) -> tuple:
+        return tuple((float(e), float(n), float(r)) for e, n, r in cs)
+
+    return FenceV1(
+        time_s=float(time_s),
+        enabled=bool(enabled),
+        inclusion_polygons_en_m=rings(getattr(fence, "inclusion_polygons_en_m", ())),
+        exclusion_polygons_en_m=rings(getattr(fence, "exclusion_polygons_en_m", ())),
+        inclusion_circles_en_m=circles(getattr(fence, "inclusion_circles_en_m", ())),
+        exclusion_circles_en_m=circles(getattr(fence, "exclusion_circles_en_m", ())),
+        radius_circle=int(radius_circle),
+        max_depth_m=None if max_depth_m is None else float(max_depth_m),
+        margin_m=float(margin_m),
     )
 
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from telemetry.schemas import (
+    FenceV1,
     HealthV1,
     MissionStateV1,
     NavEstimateV1,
@@ -39,6 +40,7 @@ ROUTE = "route"
 SETPOINT = "setpoint"
 MISSION = "mission"
 HEALTH = "health"
+FENCE = "fence"
 SONAR = "sonar"
 TRUTH = "sim/truth"
 # Queryables.
@@ -90,6 +92,9 @@ DEFAULT_KEYS: dict[str, KeySpec] = {
         KeySpec(suffix=HEALTH, message_type=HealthV1, role="autopilot", period_s=1.0, on_change=True,
                 min_gap_s=0.05),
         KeySpec(suffix=SONAR, message_type=SonarV1, role="autopilot", period_s=0.2),
+        # Published when the fences change; latched so a late monitor still draws them.
+        KeySpec(suffix=FENCE, message_type=FenceV1, role="autopilot", period_s=math.inf, on_change=True,
+                latch_repeat_s=5.0),
         KeySpec(suffix=TRUTH, message_type=TruthV1, role="sim", period_s=0.05),
     )
 }

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from mission.cli_types import plain_help
-from telemetry.keys import HEALTH, MISSION, NAV, PARTICLES, PLAN, ROUTE, SETPOINT, SONAR, TRUTH, split_key
+from telemetry.keys import FENCE, HEALTH, MISSION, NAV, PARTICLES, PLAN, ROUTE, SETPOINT, SONAR, TRUTH, split_key
 from telemetry.options import (
     DEFAULT_ENDPOINT,
     TelemetryConfigError,
@@ -47,6 +47,7 @@ from telemetry.options import (
 )
 from telemetry.schemas import (
     JSON_MESSAGES,
+    FenceV1,
     HealthV1,
     Message,
     MissionStateV1,
@@ -376,6 +377,9 @@ class SnapshotPlot:
         latest_s = None
         for sid, v in sorted(state.vehicles.items()):
             who = f"LAUV {sid}: " if many else ""
+            fence = v.latest.get(FENCE)
+            if isinstance(fence, FenceV1):
+                points.extend(self._draw_fence(fence, who))
             cloud = v.latest.get(PARTICLES)
             if isinstance(cloud, ParticleCloudV1) and len(cloud.records):
                 w = cloud.weight.astype(float)
@@ -429,6 +433,34 @@ class SnapshotPlot:
         clock = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(wall_time))
         vehicle_time = f", vehicle time {latest_s:.1f} s" if latest_s is not None else ""
         ax.set_title(f"lauv-monitor snapshot: {where}{route_text}\n{clock}{vehicle_time}", fontsize=10)
+
+    def _draw_fence(self, fence: FenceV1, who: str) -> list[np.ndarray]:
+        """The geofences: inclusion shapes green, exclusion zones red and hatched, dashed when
+        FENCE_ENABLE is 0 (uploaded but not enforced). Returns their points for the zoom."""
+        from matplotlib.patches import Circle, Polygon
+
+        style = dict(lw=1.5, zorder=1, linestyle="-" if fence.enabled else "--")
+        state = "" if fence.enabled else " (FENCE_ENABLE 0)"
+        drawn: list[np.ndarray] = []
+        first = {True: True, False: True}
+        for inclusion, polys, circles in ((True, fence.inclusion_polygons_en_m, fence.inclusion_circles_en_m),
+                                          (False, fence.exclusion_polygons_en_m, fence.exclusion_circles_en_m)):
+            colour = "tab:green" if inclusion else "tab:red"
+            kind = "inclusion fence" if inclusion else "exclusion zone"
+            extra = dict(fill=False) if inclusion else dict(fill=True, alpha=0.25, hatch="//")
+            shapes = [Polygon(np.asarray(p, dtype=float), closed=True) for p in polys]
+            shapes += [Circle((e, n), r) for e, n, r in circles]
+            for i, patch in enumerate(shapes):
+                patch.set(edgecolor=colour, facecolor=colour if not inclusion else "none", **style, **extra)
+                if first[inclusion]:
+                    patch.set_label(f"{who}{kind}{state}")
+                    first[inclusion] = False
+                self._draw(self.ax.add_patch(patch))
+            drawn += [np.asarray(p, dtype=float) for p in polys]
+            # The FENCE_RADIUS circle (300 m by default) must not zoom a 80 m map out to it.
+            drawn += [np.array([[e - r, n - r], [e + r, n + r]]) for i, (e, n, r) in enumerate(circles)
+                      if not (inclusion and i == fence.radius_circle)]
+        return drawn
 
     def _zoom(self, points: list[np.ndarray]) -> None:
         """Frame what was drawn (with a margin), inside the map; the whole map when nothing was."""

@@ -51,6 +51,7 @@ __all__ = [
     "SetpointV1",
     "MissionStateV1",
     "HealthV1",
+    "FenceV1",
     "SonarV1",
     "TruthV1",
     "StatusV1",
@@ -185,6 +186,16 @@ def _decode_value(cls: type[Message], name: str, type_text: str, value: Any) -> 
         if not isinstance(value, str):
             raise SchemaError(f"{where}: expected a string, got {value!r}")
         return value
+    if type_text.startswith("tuple[tuple[tuple[float, float]"):
+        try:
+            return tuple(tuple((float(a), float(b)) for a, b in ring) for ring in value)
+        except (TypeError, ValueError):
+            raise SchemaError(f"{where}: expected [[[x, y], ...], ...], got {value!r}") from None
+    if type_text.startswith("tuple[tuple[float, float, float]"):
+        try:
+            return tuple((float(a), float(b), float(c)) for a, b, c in value)
+        except (TypeError, ValueError):
+            raise SchemaError(f"{where}: expected [[x, y, r], ...], got {value!r}") from None
     if type_text.startswith("tuple[tuple[float, float]"):
         try:
             return tuple((float(a), float(b)) for a, b in value)
@@ -309,6 +320,7 @@ class HealthV1(Message):
     CHANGE_FIELDS: ClassVar[tuple[str, ...]] = (
         "sim_link_ok", "gcs_link_ok", "imu_ok", "compass_ok", "pressure_ok", "gps_ok", "sonar_ok",
         "localised", "prearm_ok", "motors_ok", "prearm_problem", "failsafes", "diverged",
+        "envelope_breached", "envelope_predicted", "fence_enabled",
     )
 
     time_s: float
@@ -332,6 +344,42 @@ class HealthV1(Message):
     # (dimensionless; null until enough pings). Defaults: payloads from before these fields.
     diverged: bool = False
     nis_mean: float = math.nan
+    # The safety envelope (autopilot.envelope; docs/autopilot.md "Safety envelope"): the limits
+    # breached now ("depth", "fence", "altitude", "time") and those with a breach predicted within
+    # FENCE_PRED_S (the soonest in predicted_in_s), FENCE_ENABLE, breach episodes since start, the
+    # k-sigma ellipse's signed distance to the horizontal fences (m, < 0 = beyond; null without
+    # one) and the particle weight beyond them. Defaults: payloads from before these fields.
+    envelope_breached: tuple[str, ...] = ()
+    envelope_predicted: tuple[str, ...] = ()
+    predicted_in_s: float = math.nan
+    fence_enabled: bool = False
+    fence_breach_count: int = 0
+    fence_clearance_m: float = math.nan
+    fence_weight_outside: float = math.nan
+
+
+@dataclass(frozen=True, kw_only=True)
+class FenceV1(Message):
+    """The geofences the autopilot enforces (published when they change, latched): the uploaded
+    inclusion/exclusion polygons and circles in the map frame, the FENCE_RADIUS circle around home
+    among the inclusion circles (``radius_circle`` says which, -1 none), the depth fence and the
+    margin routes keep. Empty shapes and ``enabled`` false: no fence."""
+
+    SCHEMA: ClassVar[str] = "lauv.Fence.v1"
+    CHANGE_FIELDS: ClassVar[tuple[str, ...]] = (
+        "enabled", "inclusion_polygons_en_m", "exclusion_polygons_en_m", "inclusion_circles_en_m",
+        "exclusion_circles_en_m", "max_depth_m",
+    )
+
+    time_s: float
+    enabled: bool  # FENCE_ENABLE
+    inclusion_polygons_en_m: tuple[tuple[tuple[float, float], ...], ...]  # (east_m, north_m) vertices
+    exclusion_polygons_en_m: tuple[tuple[tuple[float, float], ...], ...]
+    inclusion_circles_en_m: tuple[tuple[float, float, float], ...]  # (east_m, north_m, radius_m)
+    exclusion_circles_en_m: tuple[tuple[float, float, float], ...]
+    radius_circle: int  # index of the FENCE_RADIUS circle in inclusion_circles_en_m, -1 none
+    max_depth_m: float | None  # the depth fence (-FENCE_ALT_MIN), None when off
+    margin_m: float  # routes keep this far from the horizontal fences (NaN: none)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -395,7 +443,7 @@ class StatusV1(Message):
 
 JSON_MESSAGES: dict[str, type[Message]] = {
     cls.SCHEMA: cls
-    for cls in (NavEstimateV1, RouteV1, SetpointV1, MissionStateV1, HealthV1, SonarV1, TruthV1, StatusV1)
+    for cls in (NavEstimateV1, RouteV1, SetpointV1, MissionStateV1, HealthV1, FenceV1, SonarV1, TruthV1, StatusV1)
 }
 
 

@@ -50,8 +50,12 @@ class _FakeEndpoint:
     def __init__(self) -> None:
         self.sent: list[tuple[bytes, tuple]] = []
 
-    def send(self, data: bytes, addr: tuple) -> None:
+    def send(self, data: bytes, addr: tuple, *, droppable: bool = False) -> bool:
         self.sent.append((data, addr))
+        return True
+
+    def disconnect(self, addr: tuple) -> None:
+        pass
 
     def close(self) -> None:
         pass

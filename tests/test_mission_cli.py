@@ -222,10 +222,11 @@ def test_bad_file_exits_2_naming_the_line(tmp_path):
     assert "line 3" in r.stderr and "expected 12 tab-separated fields" in r.stderr
     fenced = tmp_path / "fenced.plan"
     doc = json.loads(write_qgc_plan(sea_plan(1)))
-    doc["geoFence"]["circles"].append({"circle": {"center": [41.15, -8.75], "radius": 20}, "inclusion": True})
+    # Fences are uploaded now (tests/test_fence_sitl.py); a malformed section is still exit 2, by JSON path.
+    doc["geoFence"]["circles"].append({"circle": {"center": [41.15, -8.75], "radius": 0}, "inclusion": True})
     fenced.write_text(json.dumps(doc))
     r = run_cli("--connect", "udpout://127.0.0.1:9", "upload", str(fenced))
-    assert r.returncode == 2 and "geofence" in r.stderr and "MAV_MISSION_UNSUPPORTED" in r.stderr
+    assert r.returncode == 2 and "geoFence.circles[0].circle.radius" in r.stderr and "must be > 0" in r.stderr
 
 
 def test_no_vehicle_exits_5_within_a_few_seconds():
@@ -365,10 +366,14 @@ def test_command_transaction_retries_and_in_progress():
 
 
 def test_parse_config_errors_exit_2(capsys):
-    for argv in (["clear"], ["--connect", "tcp://127.0.0.1:1", "clear"], ["--connect", "udpout://127.0.0.1:0", "clear"],
+    for argv in (["clear"], ["--connect", "tcp://127.0.0.1:0", "clear"], ["--connect", "udpout://127.0.0.1:0", "clear"],
+                 ["--connect", "serial://dev/ttyUSB0", "clear"], ["--connect", "sctp://127.0.0.1:1", "clear"],
                  ["--connect", "udpout://127.0.0.1:5", "mode", "FLY"]):
         with pytest.raises(SystemExit) as exc:
             mission_cli.parse_config(argv)
         assert exc.value.code == 2
     config = mission_cli.parse_config(["--connect", "udpin://[::1]:0", "monitor", "--duration", "2"])
     assert config.url.scheme == "udpin" and config.duration_s == 2.0
+    assert mission_cli.parse_config(["--connect", "tcp://127.0.0.1:5760", "clear"]).url.scheme == "tcp"
+    assert str(mission_cli.parse_config(["--connect", "serial:///dev/ttyUSB0?baud=115200", "clear"]).url) == \
+        "serial:///dev/ttyUSB0:115200"

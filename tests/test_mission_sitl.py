@@ -76,6 +76,7 @@ class Vehicle:
              "--tlog", str(self.work / f"autopilot-{n}.tlog"), "--seed", "2", *self.extra_args],
             log_path=self.work / f"autopilot-{n}.log", ready_timeout_s=60)
         self.children.append(self.ap)
+        self.ready = ready  # every link as bound (e.g. a --gcs tcpin:// in extra_args)
         self.port = ready.udpin_port()
 
     def kill_autopilot(self) -> None:
@@ -102,9 +103,12 @@ def vehicles(tmp_path):
         v.stop()
 
 
-def lauv_mission(port: int, *args, gcs: GcsClient | None = None, timeout_s: float = 30.0) -> subprocess.CompletedProcess:
-    """Run lauv-mission as a process (own group), keeping ``gcs`` polled meanwhile."""
-    argv = [sys.executable, "-m", "mission.cli", "--connect", f"udpout://127.0.0.1:{port}", *map(str, args)]
+def lauv_mission(port: int, *args, gcs: GcsClient | None = None, timeout_s: float = 30.0,
+                 connect: str | None = None) -> subprocess.CompletedProcess:
+    """Run lauv-mission as a process (own group), keeping ``gcs`` polled meanwhile; ``connect``:
+    another --connect URL than the udpin ``port`` (tcp://, serial://)."""
+    argv = [sys.executable, "-m", "mission.cli", "--connect", connect or f"udpout://127.0.0.1:{port}",
+            *map(str, args)]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             cwd=str(ROOT))
     deadline = time.monotonic() + timeout_s

@@ -21,6 +21,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from mission import cli as mission_cli
+from mission import gcs_session
 from mission.maps import load_map
 from mission.mission_items import VehicleLimits
 from mission.mission_protocol import OperationResult
@@ -313,9 +314,9 @@ def test_a_mission_not_completed_exits_3_with_the_items(tmp_path):
 
 # --- lauv-mission: a full peer table, and what "no vehicle" knows ------------------------------------
 def test_no_vehicle_says_what_was_heard():
-    assert mission_cli._heard_summary({}) == "nothing was received at all (no MAVLink frame passed)"
+    assert gcs_session._heard_summary({}) == "nothing was received at all (no MAVLink frame passed)"
     heard = {(1, 1): {"SYS_STATUS": 3, "PARAM_VALUE": 1}, (255, 190): {"HEARTBEAT": 2}}
-    text = mission_cli._heard_summary(heard)
+    text = gcs_session._heard_summary(heard)
     assert text.startswith("heard 4 frame(s) from system 1 component 1 (SYS_STATUS, PARAM_VALUE); "
                            "2 frame(s) from system 255 component 190 (HEARTBEAT)")
     assert "a vehicle that talks but sends us no HEARTBEAT" in text

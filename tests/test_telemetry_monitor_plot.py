@@ -134,3 +134,19 @@ def test_a_bad_map_is_one_clear_error(tmp_path):
                            str(tmp_path / "m.png"), "--map", str(tmp_path / "missing.npz")],
                           capture_output=True, text=True, timeout=30, cwd=ROOT)
     assert proc.returncode == 2 and "lauv-monitor: error: --map" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_snapshot_draws_the_fences():
+    from telemetry.keys import FENCE
+    from telemetry.schemas import FenceV1
+
+    state = flying_state()
+    feed(state, FENCE, FenceV1(time_s=0.0, enabled=True,
+                               inclusion_polygons_en_m=(((5.0, 5.0), (75.0, 5.0), (75.0, 50.0), (5.0, 50.0)),),
+                               exclusion_polygons_en_m=(), inclusion_circles_en_m=(),
+                               exclusion_circles_en_m=((40.0, 20.0, 6.0),), radius_circle=-1, max_depth_m=25.0,
+                               margin_m=2.0))
+    plot = SnapshotPlot(load_map("toy"))
+    plot.update(state)
+    labels = legend_texts(plot.ax)
+    assert "inclusion fence" in labels and "exclusion zone" in labels

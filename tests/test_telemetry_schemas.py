@@ -39,6 +39,9 @@ UNITLESS = {
     "waypoints_latlon_deg", "active_index", "finished", "state", "mode", "armed", "current_item", "item_count",
     "mission_state", "opaque_id", "prearm_problem", "failsafes", "comm_errors", "sim_frames", "sim_retransmissions",
     "system_id", "diverged", "nis_mean", "reason",
+    # the safety envelope (HealthV1, FenceV1)
+    "envelope_breached", "envelope_predicted", "fence_enabled", "fence_breach_count", "fence_weight_outside",
+    "enabled", "radius_circle",
     "role", "version", "pid", "published", "dropped", "send_errors", "keys", "nav", "mission", "health", "truth",
 } | {f"{n}_ok" for n in ("sim_link", "gcs_link", "imu", "compass", "pressure", "gps", "sonar", "prearm", "motors")}
 

@@ -8,10 +8,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from autopilot.service.links import LinkUrl, LinkUrlError
+from mission.link_url import SerialUrl
 from telemetry.options import ZenohOptions
 
 DEFAULT_GCS_URLS = ("udpin://127.0.0.1:0", "udpout://127.0.0.1:14550")  # as PX4 SITL
 GCS_FAILSAFE_ACTIONS = ("continue", "surface")
+GCS_SCHEMES = ("udpin", "udpout", "tcpin", "serial")  # --gcs (autopilot/service/stream_links.py for the last two)
 
 
 def default_state_dir() -> Path:
@@ -23,7 +25,7 @@ def default_state_dir() -> Path:
 @dataclass(frozen=True, kw_only=True)
 class ServiceConfig:
     sim: LinkUrl
-    gcs: tuple[LinkUrl, ...]
+    gcs: tuple[LinkUrl | SerialUrl, ...]
     map_spec: str = "toy"
     state_dir: Path
     tlog_path: Path | None = None  # None = <state_dir>/<timestamp>.tlog
@@ -55,10 +57,11 @@ class ServiceConfig:
         if self.sim.scheme != "udp":
             raise LinkUrlError(f"--sim must be udp://HOST:PORT, got {self.sim}")
         for url in self.gcs:
-            if url.scheme not in ("udpin", "udpout"):
-                raise LinkUrlError(f"--gcs must be udpin:// or udpout://, got {url}")
+            if url.scheme not in GCS_SCHEMES:
+                raise LinkUrlError(f"--gcs must be udpin://, udpout://, tcpin:// or serial://, got {url}")
         for url in (self.sim, *self.gcs):
-            if not self.allow_remote and not url.is_loopback:
+            # A serial device is no network address: --allow-remote is about networks.
+            if not self.allow_remote and not isinstance(url, SerialUrl) and not url.is_loopback:
                 raise LinkUrlError(f"{url}: not a loopback address (use --allow-remote to permit it)")
         for url in self.secure_gcs:
             if url.scheme not in ("udpin", "udpout"):

@@ -80,17 +80,25 @@ class DatagramEndpoint:
         self.errors += 1
         log.debug("%s: socket error %s", self.name, exc)
 
-    def send(self, data: bytes, addr: Address) -> None:
+    def send(self, data: bytes, addr: Address, *, droppable: bool = False) -> bool:
+        """Send one datagram; False if it was not (``droppable``, telemetry, matters to stream
+        links only: a full UDP send buffer drops any datagram, as the wire would)."""
         if self._sock is None:
-            return
+            return False
         try:
             self._sock.sendto(data, addr)
         except (BlockingIOError, InterruptedError):
             self.dropped_sends += 1
             self._ratelog(logging.WARNING, f"send-full:{self.name}", "%s: send buffer full, datagram to %s dropped "
                           "(%d so far)", self.name, addr, self.dropped_sends)
+            return False
         except OSError as exc:
             self.error_received(exc)
+            return False
+        return True
+
+    def disconnect(self, addr: Address) -> None:
+        """Nothing to close for a UDP peer (stream links close its connection)."""
 
     @property
     def local_port(self) -> int:
@@ -123,8 +131,8 @@ async def open_endpoint(
 
 
 def bind_host_for(url: LinkUrl) -> str:
-    """Where to bind for a link: the URL's own host for udpin, else the matching local side."""
-    if url.scheme == "udpin":
+    """Where to bind for a link: the URL's own host for udpin/tcpin, else the matching local side."""
+    if url.scheme in ("udpin", "tcpin"):
         return url.ip
     if url.is_loopback:
         return "::1" if ":" in url.ip else "127.0.0.1"

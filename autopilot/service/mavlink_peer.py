@@ -4,6 +4,9 @@ MAVLink parsing is stateful (partial packets, sequence and signing state per str
 peer on every link gets its own parser and two ground stations never share one. Each datagram is
 parsed as a complete unit: a truncated packet at its end is dropped, it cannot swallow the start
 of the next datagram (:func:`mission.hil_codec.parse_datagram`, the codec's pure parser).
+A peer on a byte stream (``stream=True``: a TCP connection, a serial link) has no datagrams: its
+parser keeps the partial frame at the end of a read, and frames past ``max_frames`` wait in it
+for the next call (:func:`mission.mavlink_stream.parse_stream`; ``pending_bytes``).
 
 Signing (:mod:`mission.signing`): with a :class:`~mission.signing.SigningState` the parser checks
 and the packer signs with it; every peer of the service shares the one state (key, timestamp,
@@ -17,6 +20,7 @@ from __future__ import annotations
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.service.links import Address
+from mission.mavlink_stream import parse_stream, pending_bytes
 from mission.signing import SigningState
 from mission import hil_codec
 
@@ -27,9 +31,11 @@ class MavlinkPeer:
     """A ground station (or the simulator) at one address on one link."""
 
     def __init__(self, *, link_name: str, address: Address, sysid: int, compid: int = AUTOPILOT_COMPONENT_ID,
-                 signing: SigningState | None = None, secure: bool = False, link_id: int = 0) -> None:
+                 signing: SigningState | None = None, secure: bool = False, link_id: int = 0,
+                 stream: bool = False) -> None:
         self.link_name = link_name
         self.address = address
+        self.stream = stream
         self._parser = hil_codec.new_parser()
         self._packer = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._signing = signing
@@ -47,7 +53,10 @@ class MavlinkPeer:
     def parse(self, datagram: bytes, *, max_frames: int | None = None) -> hil_codec.ParsedDatagram:
         signing = self._signing
         before = signing.counts.refused_total if signing is not None else 0
-        parsed = hil_codec.parse_datagram(self._parser, datagram, max_frames=max_frames)
+        if self.stream:  # nothing is dropped: what is not parsed now waits in the parser
+            parsed = hil_codec.ParsedDatagram(*parse_stream(self._parser, datagram, max_frames=max_frames))
+        else:
+            parsed = hil_codec.parse_datagram(self._parser, datagram, max_frames=max_frames)
         self.refused_last = 0
         if signing is not None and signing.active:
             messages = [m for m in parsed.messages
@@ -67,6 +76,11 @@ class MavlinkPeer:
         self.rx_messages += len(parsed.messages)
         self.rx_errors += len(parsed.errors)
         return parsed
+
+    @property
+    def pending_bytes(self) -> int:
+        """A stream peer's bytes received and not parsed yet (0 for a datagram peer)."""
+        return pending_bytes(self._parser) if self.stream else 0
 
     def pack(self, msg: mavlink.MAVLink_message) -> bytes:
         """Pack with this peer's sequence number (``msg.pack`` does not advance it)."""

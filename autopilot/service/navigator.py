@@ -74,6 +74,7 @@ from autopilot.mission_executor import (
     TargetKind,
 )
 from autopilot.planner import (
+    FenceClearance,
     PlannedRoute,
     PlanningError,
     check_endpoint,
@@ -86,6 +87,7 @@ from autopilot.service import tuning
 from autopilot.service.commander import Mode
 from autopilot.service.surface_fix import AveragedFix, SurfaceFixAverager, SurfaceFixParams
 from mission.bathymetry import BathymetryMap
+from mission.fence_geometry import LocalGeofence
 from mission.flight_profile import profile_for
 from mission.mission_items import MissionPlan
 from mission.vehicle_interface import ActuatorCommand, SensorSample
@@ -323,6 +325,12 @@ class Navigator:
         self._paused = False
         self._speed_override_m_s: float | None = None
         self.replans = 0  # routes planned again since start (telemetry, tests)
+        # The safety envelope's horizontal fences (set_fence): goals beyond them are refused and
+        # every route keeps the margin from them.
+        self._fence: LocalGeofence | None = None
+        self._fence_clearance: FenceClearance | None = None
+        self._fence_version = 0
+        self._fence_max_depth_m: float | None = None
 
     # --- state for telemetry -------------------------------------------------------------------
     @property
@@ -494,6 +502,49 @@ class Navigator:
             self._home_en_m = (est.east_m, est.north_m)
             self._home_frozen = True
 
+    # --- geofences (the safety envelope's; autopilot.envelope) -----------------------------------
+    def set_fence(self, fence: LocalGeofence | None, margin_m: float, *, max_depth_m: float | None = None) -> None:
+        """The horizontal fences routes must keep ``margin_m`` from (None: none), and the depth
+        fence goals must stay above (None: none). The fence is rasterised once per fence object
+        (the same object again only changes the margin)."""
+        self._fence_max_depth_m = max_depth_m
+        if fence is None or fence.empty:
+            changed = self._fence is not None
+            self._fence, self._fence_clearance = None, None
+        else:
+            changed = fence is not self._fence or self._fence_clearance is None or \
+                self._fence_clearance.margin_m != margin_m
+            if fence is not self._fence or self._fence_clearance is None:
+                grid = fence.signed_distance_grid_m(self._map)
+                grid.setflags(write=False)
+            else:
+                grid = self._fence_clearance.distance_m
+            self._fence = fence
+            self._fence_clearance = FenceClearance(distance_m=grid, margin_m=float(margin_m))
+        if changed:
+            self._fence_version += 1
+
+    @property
+    def fence_clearance(self) -> FenceClearance | None:
+        return self._fence_clearance
+
+    def _check_goal_fence(self, east_m: float, north_m: float) -> None:
+        """Refuse a goal beyond a fence, inside an exclusion zone or within the fence margin,
+        naming the fence (GoalRefused)."""
+        if self._fence is None or self._fence_clearance is None:
+            return
+        shape, d = self._fence.nearest_limit((east_m, north_m))  # the vehicle's depth is checked by the caller
+        margin = self._fence_clearance.margin_m
+        if shape is None or d >= margin:
+            return
+        where = f"goal ({east_m:g}, {north_m:g})"
+        if d < 0 and shape.kind == "inclusion":
+            raise GoalRefused(f"{where} is beyond the geofence ({shape.name}, {-d:.1f} m outside it)")
+        if d < 0:
+            raise GoalRefused(f"{where} is inside the geofence's {shape.name} ({-d:.1f} m in)")
+        raise GoalRefused(f"{where} is {d:.1f} m from the geofence's {shape.name}, inside the fence margin of "
+                          f"{margin:g} m")
+
     # --- goals -----------------------------------------------------------------------------
     @property
     def pending_goal(self) -> PendingGoal | None:
@@ -518,6 +569,10 @@ class Navigator:
                            clearance_m=float(values["PLN_CLEARANCE"]))
         except PlanningError as exc:
             raise GoalRefused(str(exc)) from None
+        if self._fence_max_depth_m is not None and depth_m > self._fence_max_depth_m:
+            raise GoalRefused(f"goal depth {depth_m:g} m is below the depth fence ({self._fence_max_depth_m:g} m, "
+                              f"FENCE_ALT_MIN {-self._fence_max_depth_m:g})")
+        self._check_goal_fence(float(east_m), float(north_m))
         return PendingGoal(east_m=float(east_m), north_m=float(north_m), depth_m=float(depth_m))
 
     def request_goal(self, east_m: float, north_m: float, depth_m: float | None, *,
@@ -589,6 +644,7 @@ class Navigator:
                 (east_m, north_m),
                 vehicle_depth_m=depth_m,
                 params=tuning.planner_params(values, self._map),
+                fence=self._fence_clearance,
             )
         except (PlanningError, ValueError) as exc:
             raise GoalRefused(str(exc)) from None
@@ -827,6 +883,7 @@ class Navigator:
             new = plan_recovery_route(
                 self._map, (est.east_m, est.north_m), route.goal_en_m, vehicle_depth_m=route.depth_m,
                 params=tuning.planner_params(values, self._map), sigma_m=sigma_m, aware=bool(int(values["PLN_AWARE"])),
+                fence=self._fence_clearance,
             )
         except (PlanningError, ValueError) as exc:
             log.warning("replan (%s) failed: %s", reason, exc)
@@ -1013,17 +1070,19 @@ class Navigator:
             self._mission_route_id = None
 
     def _executor_settings(self) -> ExecutorSettings:
-        if self._mission_settings is None or self._mission_settings_version != self._params.version:
+        version = (self._params.version, self._fence_version)
+        if self._mission_settings is None or self._mission_settings_version != version:
             values = self._params.values()
             planner = plan_route if int(values["PLN_AWARE"]) else plan_shortest_route
             params = tuning.planner_params(values, self._map)
+            fence = self._fence_clearance
 
             def plan_leg(start, goal, depth_m: float) -> PlannedRoute:
-                return planner(self._map, start, goal, vehicle_depth_m=depth_m, params=params)
+                return planner(self._map, start, goal, vehicle_depth_m=depth_m, params=params, fence=fence)
 
             self._mission_settings = ExecutorSettings(acceptance_radius_m=float(values["GUID_ACC_RAD"]),
                                                       plan_leg=plan_leg)
-            self._mission_settings_version = self._params.version
+            self._mission_settings_version = version
         return self._mission_settings
 
     def _auto(self, sample: SensorSample, step_cmd: ActuatorCommand | None) -> ActuatorCommand:

@@ -29,7 +29,10 @@ transfer belongs to, it is polled from the wall-clock tick; an accepted plan is 
 ``<state-dir>/mission.plan`` (temporary file, fsync, ``os.replace``, directory fsync) BEFORE its
 MISSION_ACK leaves, reloaded at start, and handed to the navigator's mission executor, which
 flies it in AUTO (:mod:`autopilot.mission_executor`); its events become MISSION_ITEM_REACHED,
-MISSION_CURRENT and STATUSTEXT broadcasts.
+MISSION_CURRENT and STATUSTEXT broadcasts. The same server stores the FENCE and RALLY plans
+(``<state-dir>/fence.waypoints`` / ``rally.waypoints``, persisted the same way); their models are
+:attr:`AutopilotService.geofence` / :attr:`AutopilotService.rally` (``fence_version``,
+``add_fence_listener``) for the safety envelope.
 
 State files at start (``params.json``, ``mission.plan``): temporaries of an interrupted save are
 removed; a file that cannot be read or parsed is moved aside to ``<name>.corrupt-<UTC time>``
@@ -62,6 +65,17 @@ from dataclasses import replace
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot.envelope import (
+    FENCE_TYPE_ALT_MIN,
+    FENCE_TYPE_CIRCLE,
+    EnvelopeAction,
+    EnvelopeEvent,
+    EnvelopeInput,
+    EnvelopeMonitor,
+    EventKind,
+    Limit,
+    planning_margin_m,
+)
 from autopilot.mission_executor import CurrentChanged, ItemReached, MissionState, Notice, StateChanged
 from autopilot.service import telemetry, tuning
 from autopilot.service.commander import Commander, Mode, Outcome
@@ -75,20 +89,34 @@ from autopilot.service.params import ParamListTransfer, ParamProtocol, ParamStor
 from autopilot.service.state_files import fsync_directory, move_aside, remove_stale_temporaries
 from autopilot.service.ratelimit import RateLimitedLog, TokenBucket
 from autopilot.service.sim_link import FrameKind, Received, SimSession
+from autopilot.service.stream_links import SerialEndpoint, StreamConnection, TcpServerEndpoint
 from autopilot.service.streams import StreamScheduler
 from autopilot.service.replay_log import ReplayRecorder
 from autopilot.service.tlog import TlogWriter
 from autopilot.service.vehicle_signing import VehicleSigning
 from autopilot.service.vehicle_state import SensorHealth, VehicleState
 from mission.bathymetry import BathymetryMap
+from mission.fence_geometry import LocalGeofence
+from mission.flight_profile import profile_for
+from mission.fence import FenceValidator, Geofence, RallyPlan, RallyValidator
+from mission.link_url import SerialUrl
 from mission.mission_files import MissionFileError, read_mission_file, write_mission_file
-from mission.mission_items import FRAME_GLOBAL, GeoPosition, MissionValidator, VehicleLimits
+from mission.mission_items import (
+    FRAME_GLOBAL,
+    MISSION_TYPE_FENCE,
+    MISSION_TYPE_MISSION,
+    MISSION_TYPE_RALLY,
+    GeoPosition,
+    MissionPlan,
+    MissionValidator,
+    VehicleLimits,
+)
 from mission.mission_protocol import PlanAccepted, Step, UploadFailed, VehicleMissionServer
 from mission.signing import SigningState
 from mission.vehicle_interface import ActuatorCommand
 
 from telemetry import adapters as zenoh_adapters
-from telemetry.keys import HEALTH, MISSION, NAV, PARTICLES, ROUTE, SETPOINT, SONAR
+from telemetry.keys import FENCE, HEALTH, MISSION, NAV, PARTICLES, ROUTE, SETPOINT, SONAR
 from telemetry.publisher import TelemetryConnectError, TelemetryPublisher
 
 log = logging.getLogger(__name__)
@@ -101,6 +129,13 @@ GPS_FRESH_S = 1.0  # simulation time
 SONAR_FRESH_S = 5.0  # simulation time
 INT16_UNUSED = 32767  # MANUAL_CONTROL: axis not used
 MISSION_FILE = "mission.plan"  # in the state directory (QGroundControl .plan JSON)
+# FENCE and RALLY plans: QGC WPL 110 without a home line (MAVProxy's `fence save` / `rally save`
+# form), which keeps every wire field of every item, so a plan reloaded after a restart downloads
+# exactly as it was uploaded, in whatever frame the ground station chose (a .plan's geoFence
+# section keeps shapes, not frames or groups).
+FENCE_FILE = "fence.waypoints"
+RALLY_FILE = "rally.waypoints"
+PLAN_NOUNS = {MISSION_TYPE_MISSION: "Mission", MISSION_TYPE_FENCE: "Fence", MISSION_TYPE_RALLY: "Rally"}
 PARAMS_FILE = "params.json"  # in the state directory (autopilot.service.params.ParamStore)
 MAX_REFUSAL_NOTICES = 10  # stored values refused at start, one STATUSTEXT each; the rest summed up
 MISSION_MAX_ITEMS = 1000
@@ -145,12 +180,13 @@ class GcsPeer:
         self.link = link
         self.address = address
         self.mav = MavlinkPeer(link_name=str(link.url), address=address, sysid=sysid, signing=signing,
-                               secure=link.secure, link_id=link.link_id)
+                               secure=link.secure, link_id=link.link_id, stream=link.stream)
+        self.created_s = now_s  # a TCP connection is a peer before it is heard (expiry counts from here)
         self.streams = StreamScheduler(now_s)
         self.param_list = ParamListTransfer(param_count)  # at most one list in flight per peer
         self.frame_budget = TokenBucket(rate_per_s=PEER_FRAMES_PER_S, burst=PEER_FRAMES_BURST, clock_s=clock_s)
         self.dropped_frames = 0  # over MAX_FRAMES_PER_DATAGRAM or the frame budget
-        self.fixed = fixed  # udpout: the configured peer, never expires
+        self.fixed = fixed  # udpout / serial: the configured peer, never expires
         self.told_notices = False  # the start-up notices went to it (on its first GCS HEARTBEAT)
         self.inbox: deque[mavlink.MAVLink_message] = deque()  # parsed, admitted, not yet handled
 
@@ -159,9 +195,12 @@ class GcsPeer:
 
 
 class GcsLink:
-    def __init__(self, url: LinkUrl, endpoint: DatagramEndpoint, *, secure: bool = False, link_id: int = 0) -> None:
+    def __init__(self, url: LinkUrl | SerialUrl, endpoint: DatagramEndpoint | TcpServerEndpoint | SerialEndpoint, *,
+                 secure: bool = False, link_id: int = 0) -> None:
         self.url = url
         self.endpoint = endpoint
+        # tcpin / serial: a byte stream per peer (stream_links), parsed statefully, read with backpressure
+        self.stream = url.scheme in ("tcpin", "serial")
         self.secure = secure  # --secure-gcs: SETUP_SIGNING and unsigned frames accepted (vehicle_signing)
         self.link_id = link_id  # our signing link_id on it
         self.peers: dict[Address, GcsPeer] = {}
@@ -184,6 +223,7 @@ class AutopilotService:
         # Zenoh telemetry (docs/telemetry.md); "telemetry" in this package is the MAVLink one.
         self.zenoh_pub = zenoh_pub or TelemetryPublisher.disabled(system_id=config.sysid, role="autopilot")
         self._published_route_id: int | None = None
+        self._published_fence_key: tuple | None = None
         self.map = bathymetry
         self._now = monotonic_s
         self._unix = unix_s
@@ -213,6 +253,15 @@ class AutopilotService:
         seed_seq = np.random.SeedSequence(config.seed)
         log.info("random seed %s", config.seed if config.seed is not None else f"entropy {seed_seq.entropy}")
         self.navigator = Navigator(bathymetry, self.params, np.random.default_rng(seed_seq))
+        # The safety envelope (autopilot.envelope, docs/autopilot.md "Safety envelope"): judged on
+        # every sensor frame (the cloud's rules at most every 0.2 s of simulation time).
+        self.envelope = EnvelopeMonitor(tuning.envelope_params(self.params.values()), bathymetry=bathymetry)
+        self._fence_override: LocalGeofence | None = None  # set_local_geofence (tests, until uploads set self.geofence)
+        self._fence_source: object = None  # the uploaded fence object last converted ...
+        self._uploaded_local: LocalGeofence | None = None  # ... and what it converted to
+        self._fence_key: tuple | None = None
+        self._planning_fence: LocalGeofence | None = None
+        self._armed_since_s: float | None = None  # simulation time of arming (ENV_MAX_TIME)
         self.commander = Commander()
         self.session = SimSession(sysid=self.sysid, lockstep=config.lockstep)
         self.protocol = GcsProtocol(self, self._param_protocol)
@@ -251,12 +300,27 @@ class AutopilotService:
         self._replay_log = ReplayRecorder(self.tlog, sysid=self.sysid)
         self._replay_log.start(seed_sequence=seed_seq, map_spec=config.map_spec, bathymetry=bathymetry,
                                lockstep=config.lockstep, params=self.params)
-        # Missions (docs/missions.md, "Integrating into the autopilot service").
+        # Missions (docs/missions.md, "Integrating into the autopilot service"); FENCE and RALLY
+        # plans are stored by the same server, each its own atomic, persisted plan.
         self.missions = VehicleMissionServer(validator=self._mission_validator(), sysid=self.sysid, compid=1,
-                                             on_plan_accepted=self._persist_plan)
+                                             on_plan_accepted=self._persist_plan,
+                                             fence_validator=self._fence_validator(),
+                                             rally_validator=self._rally_validator())
         self._mission_path = config.state_dir / MISSION_FILE
+        self._plan_paths = {MISSION_TYPE_MISSION: self._mission_path, MISSION_TYPE_FENCE: config.state_dir / FENCE_FILE,
+                            MISSION_TYPE_RALLY: config.state_dir / RALLY_FILE}
         self._mission_unsavable: str | None = None  # why saving would overwrite a file we must keep
+        self._plan_unsavable: dict[int, str] = {}  # the same for FENCE / RALLY
+        # The accepted fence and rally points as models, for the rest of the autopilot (the safety
+        # envelope): None when there is none. fence_version counts changes of either; listeners
+        # are called (no arguments) after each change, on the event loop.
+        self.geofence: Geofence | None = None
+        self.rally: RallyPlan | None = None
+        self.fence_version = 0
+        self._fence_listeners: list[Callable[[], None]] = []
         self._load_stored_mission()
+        for mission_type in (MISSION_TYPE_FENCE, MISSION_TYPE_RALLY):
+            self._load_stored_plan(mission_type)
 
     # --- lifecycle --------------------------------------------------------------------------
     async def start(self) -> None:
@@ -265,6 +329,9 @@ class AutopilotService:
         now = self._now()
         links = [(url, False) for url in self.config.gcs] + [(url, True) for url in self.config.secure_gcs]
         for link_id, (url, secure) in enumerate(links):
+            if url.scheme in ("tcpin", "serial"):
+                self._links.append(await self._open_stream_link(url, secure=secure, link_id=link_id))
+                continue
             link_box: list[GcsLink] = []
             endpoint = await open_endpoint(
                 str(url),
@@ -397,6 +464,10 @@ class AutopilotService:
             cmd = self.navigator.redecide(mode=self.commander.mode, armed=self.commander.armed, manual=self._manual,
                                           wall_time_s=now)
             self._after_decision()
+        if self._check_envelope(rx.sample):  # a breach acted: this frame's command changes
+            cmd = self.navigator.redecide(mode=self.commander.mode, armed=self.commander.armed, manual=self._manual,
+                                          wall_time_s=now)
+            self._after_decision()
         self._publish_frame(rx)
         if not self._ready:
             self._ready = True
@@ -508,7 +579,19 @@ class AutopilotService:
             tm.publish(HEALTH, zenoh_adapters.health_message(
                 st.health, time_s=t, sim_lost=st.sim_lost, gcs_lost=st.gcs_lost, prearm_problem=self.prearm_problem(),
                 comm_errors=st.comm_errors, sim_frames=st.sim_frames, sim_retransmissions=st.sim_retransmissions,
-                nav_diverged=st.nav_diverged, nis_mean=est.nis_mean if est is not None else math.nan))
+                nav_diverged=st.nav_diverged, nis_mean=est.nis_mean if est is not None else math.nan,
+                envelope=st.envelope))
+            if self._fence_key != self._published_fence_key:
+                self._published_fence_key = self._fence_key
+                env = self.envelope.params
+                fence = self._planning_fence
+                radius = FENCE_TYPE_CIRCLE if env.has(FENCE_TYPE_CIRCLE) and self.navigator.home_en_m is not None else 0
+                tm.publish(FENCE, zenoh_adapters.fence_message(
+                    fence, time_s=t, enabled=env.fence_enabled,
+                    max_depth_m=env.max_depth_m if env.has(FENCE_TYPE_ALT_MIN) else None,
+                    margin_m=self.navigator.fence_clearance.margin_m if self.navigator.fence_clearance else math.nan,
+                    # horizontal_fence appends the FENCE_RADIUS circle last
+                    radius_circle=len(fence.inclusion_circles_en_m) - 1 if radius and fence is not None else -1))
         except Exception:
             self._ratelog(logging.WARNING, "zenoh-status", "telemetry publish failed")
             log.debug("traceback", exc_info=True)
@@ -523,10 +606,12 @@ class AutopilotService:
             self._gcs_lost()
         self._route_mission(self.missions.poll(now_s=now))  # wall clock: the timeouts are the link's
         self._drain_mission_events()
+        self._sync_fence()
         self._refresh_state()
         self._publish_status()
         self._streams(now)
         self._send_param_lists()
+        self._drain_streams()
         if (notice := self.signing.poll()) is not None:  # periodic save; refusals grew: a bounded report
             self._text(*notice)
         if self.navigator.plan_pending_goal(wall_time_s=now):  # coalesced GUIDED goals (GoalPacing)
@@ -616,6 +701,8 @@ class AutopilotService:
         self._refresh_mission_fields()
         st.sonar_range_m = sample.sonar_range_m if sample is not None else math.nan
         st.signing_refused = self.signing.refused_counts
+        st.envelope = self.envelope.status()
+        st.fence_action = self.envelope.params.fence_action
         prearm = self.prearm_problem()
         st.health = SensorHealth(
             imu=fresh and nav.imu_ok,
@@ -627,6 +714,147 @@ class AutopilotService:
             prearm_ok=prearm is None,
             motors=fresh,
         )
+
+    # --- the safety envelope (autopilot.envelope) -----------------------------------------------
+    def set_local_geofence(self, fence: LocalGeofence | None) -> None:
+        """Install fences directly (in-process tests; a ground station's FENCE upload, where
+        accepted, sets ``self.geofence`` instead, which wins once it is not None)."""
+        self._fence_override = fence
+        self._sync_fence()
+
+    def _current_local_fence(self) -> LocalGeofence | None:
+        uploaded = getattr(self, "geofence", None)  # mission.fence.Geofence (the FENCE upload), or None
+        if uploaded is None:
+            return self._fence_override
+        if uploaded is not self._fence_source:
+            self._fence_source = uploaded
+            self._uploaded_local = uploaded.local(self.map)
+        return self._uploaded_local
+
+    def _rally_points(self) -> list[tuple[float, float, float | None]]:
+        """(east, north, depth or None) of the uploaded rally points (mission.fence.RallyPlan)."""
+        rally = getattr(self, "rally", None)
+        out = []
+        for point in getattr(rally, "points", ()) or ():
+            east, north = self.map.to_local(point.lat_deg, point.lon_deg)
+            depth = getattr(point, "depth_m", None)
+            out.append((float(east), float(north), float(depth) if depth is not None and math.isfinite(depth) else None))
+        return out
+
+    def _sync_fence(self) -> None:
+        """Give the envelope and the planner the fences as they are now (a new upload, home
+        frozen at arming, FENCE_* changed); cheap when nothing changed (the planner's raster is
+        rebuilt only for a new fence)."""
+        env = self.envelope.params
+        local = self._current_local_fence()
+        home = self.navigator.home_en_m
+        key = (id(local) if local is not None else None, env.fence_enabled, env.fence_types, env.radius_m,
+               home if env.has(FENCE_TYPE_CIRCLE) else None)
+        if key != self._fence_key:
+            self._fence_key = key
+            self.envelope.set_fence(local)
+            self._planning_fence = self.envelope.horizontal_fence(home)
+        values = self.params.values()
+        margin = planning_margin_m(env, hazard_margin_m=float(values["PLN_HAZ_MARGIN"]),
+                                   position_sigma_m=profile_for(self.map).position_sigma_m)
+        self.navigator.set_fence(self._planning_fence, margin,
+                                 max_depth_m=env.max_depth_m if env.has(FENCE_TYPE_ALT_MIN) else None)
+
+    def _envelope_active(self) -> bool:
+        p = self.envelope.params
+        return self.commander.armed and (p.fence_enabled or p.min_altitude_m > 0 or p.max_time_s > 0)
+
+    def _check_envelope(self, sample) -> bool:
+        """Judge the envelope on this frame; act on a breach. True if the mode or goal changed."""
+        if not self._envelope_active():
+            if self.commander.armed is False:
+                self.envelope.update(EnvelopeInput(time_s=sample.time_s, armed=False, depth_m=sample.depth_m))
+            return False
+        nav = self.navigator
+        t = sample.time_s
+        est = pf = None
+        route = nav.active_route if nav.following else None
+        if self.envelope.wants_cloud(t):  # the estimate costs a pass over the particles: only when used
+            est, pf = nav.estimate, nav.filter
+        particles = weights = None
+        if pf is not None:
+            particles = np.column_stack([pf.particles[0], pf.particles[1]])
+            lw = np.asarray(pf.log_weights, dtype=np.float64)
+            weights = np.exp(lw - lw.max())
+        step = self.envelope.update(EnvelopeInput(
+            time_s=t, armed=True, depth_m=sample.depth_m, sonar_range_m=sample.sonar_range_m,
+            mean_en_m=(est.east_m, est.north_m) if est is not None else None,
+            covariance_en_m2=est.covariance_en_m2 if est is not None else None,
+            particles_en_m=particles, weights=weights,
+            speed_m_s=math.hypot(est.u_m_s, est.v_m_s) if est is not None else 0.0,
+            depth_rate_m_s=nav.depth_rate_m_s,
+            route_en_m=route.waypoints_en_m if route is not None else None,
+            route_depth_m=route.depth_m if route is not None else None,
+            home_en_m=nav.home_en_m, armed_since_s=self._armed_since_s))
+        acted = False
+        for event in step.events:
+            acted |= self._envelope_event(event)
+        return acted
+
+    _ENVELOPE_WORDS = {Limit.DEPTH: "Depth fence", Limit.FENCE: "Fence", Limit.ALTITUDE: "Altitude",
+                       Limit.TIME: "Time limit"}
+
+    def _envelope_event(self, event: EnvelopeEvent) -> bool:
+        word = self._ENVELOPE_WORDS[event.limit]
+        if event.kind is EventKind.PREDICTED:
+            self._text(mavlink.MAV_SEVERITY_CRITICAL, f"{word}: {event.text}")
+            return False
+        if event.kind is EventKind.CLEARED:
+            self._text(mavlink.MAV_SEVERITY_NOTICE, f"{word}: {event.text}")
+            return False
+        log.error("envelope breach (%s): %s; action %s", event.limit.value, event.text, event.action.name)
+        head = f"{word}: {event.text}"
+        mode = self.commander.mode
+        if event.action is EnvelopeAction.REPORT or mode is Mode.SURFACE:
+            self._text(mavlink.MAV_SEVERITY_CRITICAL, head + ("" if event.action is EnvelopeAction.REPORT else
+                                                               " (already surfacing)"))
+            return False
+        if event.action is EnvelopeAction.SURFACE:
+            self._failsafe_surface(f"{head}: SURFACE")
+            return True
+        if event.action is EnvelopeAction.HOLD:
+            if mode not in (Mode.GUIDED, Mode.AUTO):
+                self.commander.force_mode(Mode.GUIDED)  # GUIDED without a goal holds at the commanded depth
+                self.navigator.clear_goal()
+            else:
+                self.navigator.set_paused(True)
+            self._text(mavlink.MAV_SEVERITY_CRITICAL, f"{head}: HOLD")
+            return True
+        return self._envelope_rtl(head)
+
+    def _envelope_rtl(self, head: str) -> bool:
+        """RTL to the nearest rally point (home if there is none), else the next nearest, else
+        home; surface when none of them can be planned (ArduPilot's "RTL or Land")."""
+        nav = self.navigator
+        est = nav.estimate
+        here = (est.east_m, est.north_m) if est is not None else nav.home_en_m
+        targets = [(e, n, d, f"rally point {i + 1}") for i, (e, n, d) in enumerate(self._rally_points())]
+        if here is not None:
+            targets.sort(key=lambda p: math.hypot(p[0] - here[0], p[1] - here[1]))
+        if nav.home_en_m is not None:
+            targets.append((nav.home_en_m[0], nav.home_en_m[1], None, "home"))
+        self.commander.force_mode(Mode.GUIDED)
+        nav.end_pause()
+        nav.set_speed_override(None)
+        nav.clear_goal()
+        problems = []
+        for east, north, depth, name in targets:
+            try:
+                nav.set_goal(east, north, depth if depth is not None else nav.depth_cmd_m)
+            except GoalRefused as exc:
+                problems.append(f"{name}: {exc}")
+                continue
+            self._text(mavlink.MAV_SEVERITY_CRITICAL, f"{head}: RTL to {name}")
+            return True
+        why = "; ".join(problems) if problems else "no rally point and no home"
+        log.error("envelope RTL impossible (%s): surfacing", why)
+        self._failsafe_surface(f"{head}: RTL impossible, SURFACE")
+        return True
 
     # --- ground stations ----------------------------------------------------------------------
     def _new_peer(self, link: GcsLink, addr: Address, now: float, *, fixed: bool) -> GcsPeer:
@@ -646,6 +874,7 @@ class AutopilotService:
                 return False
             oldest = min(evictable, key=lambda p: p.mav.last_heard_s)
             del link.peers[oldest.address]
+            link.endpoint.disconnect(oldest.address)  # a TCP connection is closed with its slot
             self._ratelog(logging.WARNING, f"evict:{link.url}",
                           "%s: peer table full (%d): dropped %s:%s (silent %.1f s) for %s:%s", link.url,
                           self.config.max_gcs_peers_per_link, oldest.address[0], oldest.address[1],
@@ -666,6 +895,9 @@ class AutopilotService:
         # the budget would let through (a flood of MTU-sized datagrams cost 1.4 ms each).
         tokens = int(peer.frame_budget.available())
         if tokens < 1:
+            if peer.mav.stream:  # a byte stream loses nothing: the bytes wait in its parser (_drain_streams)
+                peer.mav.parse(data, max_frames=0)
+                return
             peer.dropped_frames += 1
             self._ratelog(logging.WARNING, f"gcs-flood:{addr}", "flood from %s: datagram of %d bytes over budget "
                           "not parsed (%d dropped from this peer so far)", addr, len(data), peer.dropped_frames)
@@ -794,15 +1026,16 @@ class AutopilotService:
         for severity, text in replies.texts:
             self._text(severity, text)
 
-    def _send_gcs(self, peer: GcsPeer, msg: mavlink.MAVLink_message) -> None:
+    def _send_gcs(self, peer: GcsPeer, msg: mavlink.MAVLink_message, *, telemetry: bool = False) -> None:
+        """``telemetry``: a stream message, the first to go when a stream link's reader is slow."""
         try:
             data = peer.mav.pack(msg)
         except Exception:  # a field out of range is a bug here, not a reason to stop
             self._ratelog(logging.ERROR, f"pack:{msg.get_type()}", "cannot pack %s", msg.get_type())
             log.debug("pack failure", exc_info=True)
             return
-        peer.link.endpoint.send(data, peer.address)
-        self.tlog.write(data)
+        if peer.link.endpoint.send(data, peer.address, droppable=telemetry):
+            self.tlog.write(data)  # what went out (a slow stream reader's dropped telemetry did not)
 
     def _peers(self):
         for link in self._links:
@@ -830,7 +1063,7 @@ class AutopilotService:
                     cache[msg_id] = self._build(msg_id, wall)
                 built = cache[msg_id]
                 for msg in built if isinstance(built, list) else (() if built is None else (built,)):
-                    self._send_gcs(peer, msg)
+                    self._send_gcs(peer, msg, telemetry=True)
 
     def _send_param_lists(self) -> None:
         """The running PARAM_REQUEST_LIST transfers: round-robin over the peers, at most
@@ -858,9 +1091,57 @@ class AutopilotService:
     def _expire_peers(self, now: float) -> None:
         for link in self._links:
             for addr, peer in list(link.peers.items()):
-                if not peer.fixed and now - peer.mav.last_heard_s > self.config.gcs_peer_expiry_s:
+                if not peer.fixed and now - max(peer.mav.last_heard_s, peer.created_s) > self.config.gcs_peer_expiry_s:
                     log.info("ground station %s:%s silent, dropped", addr[0], addr[1])
                     del link.peers[addr]
+                    link.endpoint.disconnect(addr)
+
+    # --- stream links (tcpin, serial: autopilot/service/stream_links.py) ------------------------
+    async def _open_stream_link(self, url: LinkUrl | SerialUrl, *, secure: bool, link_id: int) -> GcsLink:
+        """The link exists before its endpoint starts: a serial device's peer opens at once."""
+        box: list[GcsLink] = []
+        callbacks = dict(on_open=lambda conn: self._on_stream_open(box[0], conn),
+                         on_data=lambda conn, data: self._on_stream_data(box[0], conn, data),
+                         on_closed=lambda conn: self._on_stream_closed(box[0], conn), clock_s=self._now)
+        endpoint = SerialEndpoint(url, **callbacks) if isinstance(url, SerialUrl) else TcpServerEndpoint(url, **callbacks)
+        link = GcsLink(url, endpoint, secure=secure, link_id=link_id)
+        box.append(link)
+        await endpoint.start()
+        if isinstance(endpoint, TcpServerEndpoint):
+            link.url = url.with_port(endpoint.local_port)
+            endpoint.name = str(link.url)
+        return link
+
+    def _on_stream_open(self, link: GcsLink, conn: StreamConnection) -> bool:
+        """A connection (or the serial device) is a peer from the start: it holds the stream's
+        parser state, and gets telemetry at once (as on ArduPilot's TCP and serial ports). A full
+        tcpin link evicts its least recently heard peer (_admit): a connection never heard first."""
+        now = self._now()
+        return self._admit(link, self._new_peer(link, conn.address, now, fixed=isinstance(link.url, SerialUrl)), now)
+
+    def _on_stream_data(self, link: GcsLink, conn: StreamConnection, data: bytes) -> None:
+        """Bytes of one read: the same per-peer handling as a datagram's, then reading paused while
+        more than the link's limit waits to be parsed (the frame budget parses no faster)."""
+        peer = link.peers.get(conn.address)
+        if peer is None:
+            return  # evicted or expired: its connection is being closed
+        self._on_gcs_datagram(link, data, conn.address)
+        link.endpoint.throttle(conn.address, peer.mav.pending_bytes)
+
+    def _on_stream_closed(self, link: GcsLink, conn: StreamConnection) -> None:
+        if link.peers.pop(conn.address, None) is not None:
+            log.info("ground station %s:%s on %s disconnected", conn.address[0], conn.address[1], link.url)
+
+    def _drain_streams(self) -> None:
+        """From the tick: frames a stream peer sent past its per-read share or its frame budget
+        (a read parses at most MAX_FRAMES_PER_DATAGRAM, as a datagram does)."""
+        for link in self._links:
+            if not link.stream:
+                continue
+            for addr, peer in list(link.peers.items()):
+                if peer.mav.pending_bytes:
+                    self._on_gcs_datagram(link, b"", addr)
+                    link.endpoint.throttle(addr, peer.mav.pending_bytes)
 
     # --- missions -----------------------------------------------------------------------------
     @property
@@ -873,6 +1154,57 @@ class AutopilotService:
         return MissionValidator(bathymetry=self.map, limits=VehicleLimits(
             max_depth_m=MISSION_MAX_DEPTH_M, clearance_m=float(self.params["PLN_CLEARANCE"]),
             max_items=MISSION_MAX_ITEMS, max_speed_m_s=MISSION_MAX_SPEED_M_S))
+
+    def _limits(self) -> VehicleLimits:
+        return VehicleLimits(max_depth_m=MISSION_MAX_DEPTH_M, clearance_m=float(self.params["PLN_CLEARANCE"]),
+                             max_items=MISSION_MAX_ITEMS, max_speed_m_s=MISSION_MAX_SPEED_M_S)
+
+    def _fence_validator(self) -> FenceValidator:
+        return FenceValidator(bathymetry=self.map, limits=self._limits())
+
+    def _rally_validator(self) -> RallyValidator:
+        return RallyValidator(bathymetry=self.map, limits=self._limits())
+
+    def add_fence_listener(self, listener: Callable[[], None]) -> None:
+        """Call ``listener()`` after every change of :attr:`geofence` or :attr:`rally`."""
+        self._fence_listeners.append(listener)
+
+    def _fence_or_rally_changed(self, plan: MissionPlan) -> None:
+        """Rebuild the model of an accepted FENCE / RALLY plan (validated already, so it parses)."""
+        if plan.mission_type == MISSION_TYPE_FENCE:
+            self.geofence = Geofence.from_plan(plan) if len(plan) else None
+        else:
+            self.rally = RallyPlan.from_plan(plan) if len(plan) else None
+        self.fence_version += 1
+        for listener in list(self._fence_listeners):
+            try:
+                listener()
+            except Exception:  # a listener's bug must not lose the plan or the ACK
+                log.exception("fence listener failed")
+
+    def _load_stored_plan(self, mission_type: int) -> None:
+        """The FENCE or RALLY plan accepted before the last shutdown, as _load_stored_mission does
+        for the mission: unreadable -> moved aside (CRITICAL), refused by this map -> left in place."""
+        path = self._plan_paths[mission_type]
+        noun = PLAN_NOUNS[mission_type]
+        remove_stale_temporaries(path.parent, f".{glob.escape(path.name)}.*.tmp")
+        if not (path.exists() or path.is_symlink()):
+            return
+        try:
+            plan = read_mission_file(path, max_bytes=MISSION_FILE_MAX_BYTES, mission_type=mission_type).plan
+        except Exception as exc:  # noqa: BLE001 - MissionFileError, or a reader bug: never a failed start
+            if not isinstance(exc, MissionFileError):
+                log.debug("traceback", exc_info=True)
+            problem = exc.problem if isinstance(exc, MissionFileError) else f"{type(exc).__name__}: {exc}"
+            self._mission_file_unusable(path, problem, mission_type)
+            return
+        verdict = self.missions.load_plan(plan)
+        if not verdict.accepted:
+            log.warning("stored %s %s refused (%s), starting with none", noun.lower(), path, verdict)
+            self._notices.append((mavlink.MAV_SEVERITY_WARNING, f"Stored {noun.lower()} refused, none loaded: {verdict}"))
+            return
+        self._fence_or_rally_changed(plan)
+        log.info("%s of %d items loaded from %s (opaque_id 0x%08x)", noun.lower(), len(plan), path, plan.opaque_id)
 
     def _load_stored_mission(self) -> None:
         """The plan accepted before the last shutdown (or crash), if it still validates.
@@ -902,19 +1234,24 @@ class AutopilotService:
         self.navigator.drain_mission_events()  # nobody to tell yet
         log.info("mission of %d items loaded from %s (opaque_id 0x%08x)", len(plan), path, plan.opaque_id)
 
-    def _mission_file_unusable(self, path, problem: str) -> None:
+    def _mission_file_unusable(self, path, problem: str, mission_type: int = MISSION_TYPE_MISSION) -> None:
+        what = PLAN_NOUNS[mission_type].lower()
         try:
             moved = move_aside(path, unix_s=self._unix())
         except OSError as exc:
-            self._mission_unsavable = f"{path.name} unusable and not movable ({exc.strerror or exc})"
-            log.error("stored mission %s: %s; cannot move it aside (%s): no mission, and uploads will NOT be "
-                      "saved in this run (that would overwrite it)", path, problem, exc)
+            unsavable = f"{path.name} unusable and not movable ({exc.strerror or exc})"
+            if mission_type == MISSION_TYPE_MISSION:
+                self._mission_unsavable = unsavable
+            else:
+                self._plan_unsavable[mission_type] = unsavable
+            log.error("stored %s %s: %s; cannot move it aside (%s): no %s, and uploads will NOT be "
+                      "saved in this run (that would overwrite it)", what, path, problem, exc, what)
             self._notices.append((mavlink.MAV_SEVERITY_CRITICAL,
-                                  f"{path.name} unusable ({problem}) and not movable: no mission, uploads NOT saved"))
+                                  f"{path.name} unusable ({problem}) and not movable: no {what}, uploads NOT saved"))
             return
-        log.error("stored mission %s: %s; moved to %s, starting with no mission", path, problem, moved)
+        log.error("stored %s %s: %s; moved to %s, starting with no %s", what, path, problem, moved, what)
         self._notices.append((mavlink.MAV_SEVERITY_CRITICAL,
-                              f"{path.name} corrupt ({problem}): moved to {moved.name}; no mission loaded"))
+                              f"{path.name} corrupt ({problem}): moved to {moved.name}; no {what} loaded"))
 
     def _home_geo(self) -> GeoPosition | None:
         home = self.navigator.home_en_m
@@ -926,6 +1263,9 @@ class AutopilotService:
     def _persist_plan(self, event: PlanAccepted) -> None:
         """VehicleMissionServer's on_plan_accepted: runs BEFORE the MISSION_ACK is returned, so a
         ground station that saw ACCEPTED knows the plan is on disk."""
+        if event.plan.mission_type != MISSION_TYPE_MISSION:
+            self._persist_other_plan(event.plan)
+            return
         if self._mission_unsavable is not None:
             log.error("mission accepted but not saved: %s", self._mission_unsavable)
             self._text(mavlink.MAV_SEVERITY_WARNING, f"Mission accepted but NOT saved: {self._mission_unsavable}")
@@ -940,6 +1280,22 @@ class AutopilotService:
             return
         log.info("mission of %d items saved to %s", len(event.plan), self._mission_path)
 
+    def _persist_other_plan(self, plan: MissionPlan) -> None:
+        """A FENCE / RALLY plan to its file (WPL, every wire field), then its model to the listeners."""
+        path = self._plan_paths[plan.mission_type]
+        noun = PLAN_NOUNS[plan.mission_type]
+        unsavable = self._plan_unsavable.get(plan.mission_type)
+        try:
+            if unsavable is not None:
+                raise ValueError(unsavable)
+            write_mission_file(path, plan, fmt="wpl")  # temp, fsync, rename
+            fsync_directory(path.parent)
+            log.info("%s of %d items saved to %s", noun.lower(), len(plan), path)
+        except (OSError, ValueError) as exc:
+            log.error("%s accepted but not saved to %s: %s", noun.lower(), path, exc)
+            self._text(mavlink.MAV_SEVERITY_WARNING, f"{noun} accepted but NOT saved: {getattr(exc, 'strerror', None) or exc}")
+        self._fence_or_rally_changed(plan)
+
     def _route_mission(self, step: Step) -> None:
         for out in step.messages:
             if isinstance(out.peer, GcsPeer):
@@ -949,17 +1305,25 @@ class AutopilotService:
         for event in step.events:
             if isinstance(event, PlanAccepted):
                 n = len(event.plan)
+                if event.plan.mission_type == MISSION_TYPE_FENCE:
+                    fence = self.geofence
+                    self._text(mavlink.MAV_SEVERITY_INFO, f"Fence accepted: {fence.summary()}" if fence else "Fence cleared")
+                    continue
+                if event.plan.mission_type == MISSION_TYPE_RALLY:
+                    self._text(mavlink.MAV_SEVERITY_INFO, f"Rally accepted: {n} points" if n else "Rally cleared")
+                    continue
                 self._text(mavlink.MAV_SEVERITY_INFO, f"Mission accepted: {n} items" if n else "Mission cleared")
                 self.navigator.mission_load(event.plan)
                 self._drain_mission_events()
                 self._wake()
             elif isinstance(event, UploadFailed):
+                noun = PLAN_NOUNS.get(event.mission_type, "Mission")
                 if event.result is None:
-                    self._text(mavlink.MAV_SEVERITY_WARNING, "Mission upload timed out")
+                    self._text(mavlink.MAV_SEVERITY_WARNING, f"{noun} upload timed out")
                 elif event.result == mavlink.MAV_MISSION_OPERATION_CANCELLED:
-                    self._text(mavlink.MAV_SEVERITY_WARNING, f"Mission upload cancelled: {event.reason}")
+                    self._text(mavlink.MAV_SEVERITY_WARNING, f"{noun} upload cancelled: {event.reason}")
                 else:
-                    self._text(mavlink.MAV_SEVERITY_WARNING, f"Mission refused: {event.reason}")
+                    self._text(mavlink.MAV_SEVERITY_WARNING, f"{noun} refused: {event.reason}")
 
     def _refresh_mission_fields(self) -> None:
         st = self.state
@@ -1002,6 +1366,10 @@ class AutopilotService:
         self.navigator.apply_params()
         if name == "PLN_CLEARANCE" and hasattr(self, "missions"):
             self.missions.validator = self._mission_validator()  # applies to the next validation
+            self.missions.set_validator(MISSION_TYPE_RALLY, self._rally_validator())
+        if name.startswith(("FENCE_", "ENV_")) or name == "PLN_HAZ_MARGIN":
+            self.envelope.set_params(tuning.envelope_params(self.params.values()))
+            self._sync_fence()
         if name == "FS_SIM_TIMEOUT":
             self._sim_watchdog.timeout_s = value
         elif name == "FS_GCS_TIMEOUT":
@@ -1021,10 +1389,13 @@ class AutopilotService:
         outcome = self.commander.arm(prearm_problem=self.prearm_problem(), force=force)
         if outcome.changed:
             self.navigator.freeze_home()
+            self._armed_since_s = self.state.sim_time_us / 1e6
+            self._sync_fence()  # FENCE_RADIUS is around the home just frozen
         return outcome
 
     def disarm(self) -> Outcome:
         self.navigator.end_pause()
+        self._armed_since_s = None
         return self.commander.disarm()
 
     def set_mode(self, number: float) -> Outcome:

@@ -40,6 +40,8 @@ DEFAULT_INTERVALS_S: dict[int, float | None] = {
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 5.0,
     # The navigation state by name (spread, ESS, NIS, seafloor, map depth): telemetry.NAMED_VALUES.
     mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 1.0,
+    # While a fence is enabled (FENCE_ENABLE = 1; nothing is sent otherwise, as ArduPilot).
+    mavlink.MAVLINK_MSG_ID_FENCE_STATUS: 1.0,
     # Requestable (MAV_CMD_REQUEST_MESSAGE) and streamable on request, off by default.
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: None,
 }
@@ -51,7 +53,8 @@ DATA_STREAM_MESSAGES: dict[int, tuple[int, ...]] = {
     mavlink.MAV_DATA_STREAM_RAW_SENSORS: (mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE,),
     mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (
         mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
-        mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT),
+        mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
+        mavlink.MAVLINK_MSG_ID_FENCE_STATUS),  # ArduPilot sends FENCE_STATUS in EXTENDED_STATUS
     mavlink.MAV_DATA_STREAM_RC_CHANNELS: (),
     mavlink.MAV_DATA_STREAM_RAW_CONTROLLER: (),
     mavlink.MAV_DATA_STREAM_POSITION: (

@@ -219,9 +219,18 @@ def sensor_bits(state: VehicleState) -> tuple[int, int, int]:
                 healthy |= bits
     # GEOFENCE is healthy while no fence is breached (ArduPilot's AP_Fence health): with no fence
     # it is neither present nor enabled but healthy, as ArduPilot reports it; MAVProxy, which reads
-    # the bit for ArduPilot vehicles, says "fence breach" when it is not.
-    healthy = (healthy & SENSORS_PRESENT) | _S.MAV_SYS_STATUS_GEOFENCE
-    return SENSORS_PRESENT, enabled, healthy
+    # the bit for ArduPilot vehicles, says "fence breach" when it is not. With FENCE_ENABLE = 1 it
+    # is present and enabled too, and healthy unless a fence (depth, altitude, horizontal; not the
+    # time limit) is breached.
+    env = state.envelope
+    present = SENSORS_PRESENT
+    healthy &= SENSORS_PRESENT
+    if env.fence_enabled:
+        present |= _S.MAV_SYS_STATUS_GEOFENCE
+        enabled |= _S.MAV_SYS_STATUS_GEOFENCE
+    if not env.fence_breached:
+        healthy |= _S.MAV_SYS_STATUS_GEOFENCE
+    return present, enabled, healthy
 
 
 def sys_status(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_message:
@@ -561,6 +570,25 @@ NAMED_VALUES = {
 }
 
 
+def fence_status(state: VehicleState, bathy: BathymetryMap) -> mavlink.MAVLink_message | None:
+    """FENCE_STATUS while a fence is enabled (None otherwise, as ArduPilot sends it only then):
+    breach_status 1 while a fence is breached, breach_count the episodes since start, breach_type
+    the latest's FENCE_BREACH (MINALT for the depth fence and ENV_MIN_ALT, BOUNDARY for the
+    horizontal fences), breach_time its time_boot_ms; breach_mitigation NONE when FENCE_ACTION only
+    reports, UNKNOWN otherwise (the action is not one MAVLink's FENCE_MITIGATE names)."""
+    env = state.envelope
+    if not env.fence_enabled:
+        return None
+    breach_ms = 0 if not math.isfinite(env.breach_time_s) else int(env.breach_time_s * 1000) & 0xFFFFFFFF
+    return mavlink.MAVLink_fence_status_message(
+        breach_status=1 if env.fence_breached else 0,
+        breach_count=_clamp_int(env.breach_count, 0, UINT16_MAX),
+        breach_type=int(env.breach_type),
+        breach_time=breach_ms,
+        breach_mitigation=mavlink.FENCE_MITIGATE_NONE if state.fence_action == 0 else mavlink.FENCE_MITIGATE_UNKNOWN,
+    )
+
+
 def named_values(state: VehicleState, bathy: BathymetryMap) -> list[mavlink.MAVLink_message]:
     est = state.estimate
     if est is None:
@@ -592,5 +620,6 @@ BUILDERS: dict[int, Builder] = {
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: home_position,
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
     mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: named_values,  # several messages, one per name
+    mavlink.MAVLINK_MSG_ID_FENCE_STATUS: fence_status,
 }
 # SYSTEM_TIME needs the wall clock; the service binds it (see service.py).

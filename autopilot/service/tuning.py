@@ -38,6 +38,7 @@ import math
 from collections.abc import Callable, Mapping
 from functools import partial
 
+from autopilot.envelope import EnvelopeParams
 from autopilot.core import AutopilotConfig, filter_params_for, planner_params_for, terrain_nav_filter_params
 from autopilot.guidance import GuidanceParams
 from autopilot.localizer import ParticleFilterParams
@@ -59,6 +60,8 @@ FS_NAV_RESPREAD = 0  # FS_NAV_ACTION: re-spread the particle cloud and continue
 FS_NAV_SURFACE = 1  # FS_NAV_ACTION: surface for a GPS fix
 
 PF_PARTICLES_MAX = 100_000
+MAX_DEPTH_M = 100.0  # the LAUV's rating (navigator.MAX_DEPTH_M)
+ACTIONS_TEXT = "0 report, 1 RTL to the nearest rally point (home if none) or surface, 2 surface, 4 hold (ArduPilot's numbers)"
 PAYOFF_CODES = {"threshold": 0, "information": 1}  # PLN_PAYOFF
 
 
@@ -98,6 +101,7 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
     big = 1e6
     pf = default_filter_params(bathymetry)
     profile = profile_for(bathymetry)
+    env = EnvelopeParams()
     return [
         ParamSpec(name="SYSID_THISMAV", kind=INT, default=1, min_value=1, max_value=255, read_only=True,
                   description="MAVLink system id (read-only: set with --sysid)"),
@@ -174,6 +178,37 @@ def param_specs(bathymetry: BathymetryMap) -> list[ParamSpec]:
                   description="navigation diverged (innovation test failed): 0 re-spread the particles, 1 surface"),
         ParamSpec(name="FS_NAV_RESPREAD", kind=REAL, default=30.0, min_value=1.0, max_value=3600.0, units="s",
                   description="FS_NAV_ACTION 0: at most one re-spread per this long (simulation time)"),
+        # The safety envelope (autopilot.envelope; docs/autopilot.md "Safety envelope"). FENCE_* are
+        # ArduSub's names and numbers where ArduSub has them.
+        ParamSpec(name="FENCE_ENABLE", kind=INT, default=0, min_value=0, max_value=1,
+                  description="fences (depth, FENCE_RADIUS, uploaded polygons/circles): 0 off, 1 on"),
+        ParamSpec(name="FENCE_TYPE", kind=INT, default=env.fence_types, min_value=0, max_value=15,
+                  description="fence types, bitmask: 2 circle of FENCE_RADIUS around home, 4 uploaded "
+                              "polygons/circles, 8 depth (FENCE_ALT_MIN); 1 (max altitude) is ignored"),
+        ParamSpec(name="FENCE_ACTION", kind=INT, default=env.fence_action, min_value=0, max_value=4,
+                  description=f"fence breach: {ACTIONS_TEXT}"),
+        ParamSpec(name="FENCE_ALT_MIN", kind=REAL, default=-env.max_depth_m, min_value=-MAX_DEPTH_M, max_value=0.0,
+                  units="m", description="depth fence: minimum altitude = -maximum depth (ArduSub's)"),
+        ParamSpec(name="FENCE_RADIUS", kind=REAL, default=env.radius_m, min_value=1.0, max_value=big, units="m",
+                  description="circle fence: maximum distance from home"),
+        ParamSpec(name="FENCE_MARGIN", kind=REAL, default=env.margin_m, min_value=0.0, max_value=big, units="m",
+                  takes_effect=NEXT_GOAL, description="routes keep at least this far from fences"),
+        ParamSpec(name="FENCE_SIGMA", kind=REAL, default=env.sigma_k, min_value=0.0, max_value=10.0,
+                  description="a fence is breached when the filter's k-sigma ellipse reaches beyond it (k); routes "
+                              "keep k x the expected position error from fences"),
+        ParamSpec(name="FENCE_PART_FRAC", kind=REAL, default=env.particle_fraction, min_value=0.0, max_value=1.0,
+                  description="... or when more than this fraction of the particle weight is beyond it (1 = off)"),
+        ParamSpec(name="FENCE_PRED_S", kind=REAL, default=env.predict_s, min_value=0.0, max_value=600.0, units="s",
+                  description="warn of a breach predicted this far ahead along the route (0 = off)"),
+        ParamSpec(name="ENV_MIN_ALT", kind=REAL, default=env.min_altitude_m, min_value=0.0, max_value=MAX_DEPTH_M,
+                  units="m", description="minimum altitude above the seafloor (sonar; the map under the cloud "
+                                         "without a return); 0 = off"),
+        ParamSpec(name="ENV_ALT_ACTION", kind=INT, default=env.altitude_action, min_value=0, max_value=4,
+                  description=f"ENV_MIN_ALT breach: {ACTIONS_TEXT}"),
+        ParamSpec(name="ENV_MAX_TIME", kind=REAL, default=env.max_time_s, min_value=0.0, max_value=1e7, units="s",
+                  description="maximum mission time since arming (simulation time); 0 = off"),
+        ParamSpec(name="ENV_TIME_ACTION", kind=INT, default=env.time_action, min_value=0, max_value=4,
+                  description=f"ENV_MAX_TIME reached: {ACTIONS_TEXT}"),
     ]
 
 
@@ -254,11 +289,31 @@ def autopilot_config(values: Mapping[str, float], bathymetry: BathymetryMap | No
     )
 
 
+def envelope_params(values: Mapping[str, float]) -> EnvelopeParams:
+    """The safety envelope's settings (its ValueError refuses e.g. FENCE_ACTION 3)."""
+    return EnvelopeParams(
+        fence_enabled=bool(int(values["FENCE_ENABLE"])),
+        fence_types=int(values["FENCE_TYPE"]),
+        fence_action=int(values["FENCE_ACTION"]),
+        max_depth_m=-float(values["FENCE_ALT_MIN"]),
+        radius_m=float(values["FENCE_RADIUS"]),
+        margin_m=float(values["FENCE_MARGIN"]),
+        sigma_k=float(values["FENCE_SIGMA"]),
+        particle_fraction=float(values["FENCE_PART_FRAC"]),
+        predict_s=float(values["FENCE_PRED_S"]),
+        min_altitude_m=float(values["ENV_MIN_ALT"]),
+        altitude_action=int(values["ENV_ALT_ACTION"]),
+        max_time_s=float(values["ENV_MAX_TIME"]),
+        time_action=int(values["ENV_TIME_ACTION"]),
+    )
+
+
 def validate(values: Mapping[str, float], bathymetry: BathymetryMap | None = None) -> None:
     """Raise the components' ValueError if the table would not build their configurations."""
     autopilot_config(values, bathymetry)
     planner_params(values, bathymetry)
     replan_params(values)
+    envelope_params(values)
 
 
 def validator(bathymetry: BathymetryMap) -> Callable[[Mapping[str, float]], None]:

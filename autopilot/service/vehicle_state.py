@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from autopilot.envelope import EnvelopeStatus
 from autopilot.guidance import GuidanceOutput
 from autopilot.localizer import NavEstimate
 from autopilot.service.commander import Mode
@@ -81,6 +82,9 @@ class VehicleState:
     mission_state: int = 1  # MISSION_STATE_NO_MISSION
     mission_mode: int = 2
     mission_id: int = 0
+    # The safety envelope (autopilot.envelope): fences enabled, what is breached, counts.
+    envelope: EnvelopeStatus = field(default_factory=EnvelopeStatus)
+    fence_action: int = 1  # FENCE_ACTION (FENCE_STATUS.breach_mitigation)
 
     @property
     def time_boot_ms(self) -> int:
