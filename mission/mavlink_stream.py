@@ -31,7 +31,7 @@ from collections.abc import Callable
 from pymavlink.dialects.v20 import common as mavlink
 
 from mission.link_url import LinkUrl, SerialUrl
-from mission.mavlink_udp import MavlinkUdpLink, new_parser
+from mission.mavlink_udp import MavlinkUdpLink, packer_and_parser
 from mission.signing import SigningState
 
 log = logging.getLogger(__name__)
@@ -92,12 +92,8 @@ class MavlinkStreamLink:
                  clock: Callable[[], float] = time.monotonic, signing: SigningState | None = None) -> None:
         self.url = url
         self.clock = clock
-        self._packer = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self._parser = new_parser()
+        self._packer, self._parser = packer_and_parser(sysid, compid, signing)
         self.signing = signing
-        if signing is not None:
-            signing.attach(self._packer)
-            signing.attach(self._parser)
         self.rx_errors = 0
         self.tx_packets = 0
         self.closed_by_peer = False

@@ -41,6 +41,17 @@ log = logging.getLogger(__name__)
 MAX_DATAGRAM = 65535
 
 
+def packer_and_parser(sysid: int, compid: int, signing: SigningState | None) -> tuple[mavlink.MAVLink, mavlink.MAVLink]:
+    """Our packer (its ids and sequence) and the peer's parser, both on ``signing`` if given:
+    what every ground-station link (UDP, TCP, serial) holds."""
+    packer = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    parser = new_parser()
+    if signing is not None:
+        signing.attach(packer)
+        signing.attach(parser)
+    return packer, parser
+
+
 class MavlinkUdpLink:
     """One UDP socket speaking MAVLink 2 as (``sysid``, ``compid``); blocking with timeouts."""
 
@@ -65,12 +76,8 @@ class MavlinkUdpLink:
             self._sock.close()
             raise
         self._sock.setblocking(False)
-        self._packer = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self._parser = new_parser()
+        self._packer, self._parser = packer_and_parser(sysid, compid, signing)
         self.signing = signing
-        if signing is not None:
-            signing.attach(self._packer)
-            signing.attach(self._parser)
         self.rx_errors = 0
         self.tx_packets = 0
 
