@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -250,23 +253,28 @@ def test_malformed_sections_name_the_json_path(edit, where):
     assert where in str(info.value)
 
 
-def test_fence_wpl_has_no_home_line_and_is_mavproxys_format(tmp_path, monkeypatch):
+def test_fence_wpl_has_no_home_line_and_is_mavproxys_format(tmp_path):
     plan = FENCE.to_plan()
     text = write_wpl(plan)
     lines = text.splitlines()
     assert lines[0] == "QGC WPL 110" and lines[1].startswith("0\t0\t3\t5000\t") and len(lines) == 1 + len(plan)
     back = parse_mission_text(text, source="f.waypoints", mission_type=MISSION_TYPE_FENCE).plan
     assert back == plan and back.mission_type == MISSION_TYPE_FENCE and back.opaque_id == plan.opaque_id
-    # pymavlink's own reader (MAVProxy's `fence load`) sees the same items.
-    monkeypatch.setenv("MAVLINK20", "1")  # MAVProxy's fence loader insists on it
-    from pymavlink import mavwp  # noqa: PLC0415
-
+    # pymavlink's own reader (MAVProxy's `fence load`) sees the same items. In a process of its
+    # own: the loader needs MAVLINK20=1 set before pymavlink.mavutil is first imported, which in
+    # this process another test may already have done.
     path = tmp_path / "fence.txt"
     write_mission_file(path, plan)
-    loader = mavwp.MissionItemProtocol_Fence(target_system=1, target_component=1)
-    assert loader.load(str(path)) == len(plan)
-    assert [(w.command, round(w.x * 1e7), round(w.y * 1e7), w.param1) for w in loader.wpoints] == \
-        [(w.command, w.x, w.y, w.param1) for w in plan.wire_items]
+    script = ("import json, sys\nfrom pymavlink import mavwp\n"
+              "loader = mavwp.MissionItemProtocol_Fence(target_system=1, target_component=1)\n"
+              "n = loader.load(sys.argv[1])\n"
+              "print(json.dumps([n, [[w.command, round(w.x * 1e7), round(w.y * 1e7), w.param1] for w in loader.wpoints]]))\n")
+    r = subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "MAVLINK20": "1"})
+    assert r.returncode == 0, r.stderr
+    n, items = json.loads(r.stdout)
+    assert n == len(plan)
+    assert items == [[w.command, w.x, w.y, w.param1] for w in plan.wire_items]
     with pytest.raises(ValueError, match="fence="):
         write_mission_file(tmp_path / "x.plan", plan)
 

@@ -14,9 +14,11 @@ import pytest
 from pymavlink import mavparm
 from test_mission_sitl import lauv_mission, vehicles  # noqa: F401 (fixture)
 
+from autopilot.service.tuning import param_specs
+from mission.maps import load_map
 from mission.param_files import read_param_file
 
-N_PARAMS = 32  # autopilot/service/tuning.py's table
+N_PARAMS = len(param_specs(load_map("toy")))  # autopilot/service/tuning.py's table, as the vehicle serves it
 
 
 def f32(x: float) -> float:

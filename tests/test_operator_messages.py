@@ -251,10 +251,13 @@ def _start_flight(tmp_path: Path) -> tuple[subprocess.Popen, int]:
     proc = subprocess.Popen(_sitl_argv(tmp_path, "--speedup", "1"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, cwd=str(ROOT), env=_env(tmp_path), start_new_session=True)
     deadline = time.monotonic() + 60
-    while not (pids := _children_of(str(tmp_path))):
+    # Both children up and the autopilot past its READY line: its tlog (opened in start(), before
+    # READY) holds frames once the lockstep session runs. A fixed sleep raced on a loaded machine.
+    while not ((pids := _children_of(str(tmp_path)))
+               and any(t.stat().st_size > 0 for t in tmp_path.glob("lauv-sitl-*/**/*.tlog"))):
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.2)
-    time.sleep(3.0)  # connected and preparing the flight
+    time.sleep(1.0)  # the launcher's ground station connected
     return proc, pids[0]
 
 

@@ -24,7 +24,9 @@ or in a form the autopilot must refuse:
 - ARM_DISARM (p1 not 0/1), DO_SET_MODE / SET_MODE (no CUSTOM_MODE_ENABLED flag),
   MISSION_START / DO_SET_MISSION_CURRENT / MISSION_SET_CURRENT (items that cannot exist),
   DO_REPOSITION and the SET_POSITION_TARGETs (non-finite or impossible positions, velocity
-  setpoints, unsupported frames), NAV_RETURN_TO_LAUNCH never;
+  setpoints, unsupported frames), DO_PAUSE_CONTINUE (p1 not 0/1), DO_CHANGE_SPEED (climb/descent
+  speed types), PREFLIGHT_REBOOT_SHUTDOWN (p1 neither reboot nor shutdown; armed, both are refused
+  anyway), NAV_RETURN_TO_LAUNCH and NAV_LAND (surfacing) never;
 - PARAM_SET only with unknown names, the read-only SYSID_THISMAV, values that are NaN, infinite
   or outside the parameter's range, or a param_type that cannot carry the value;
 - MISSION_COUNT only with more items than the vehicle takes (so no upload starts and none can
@@ -77,7 +79,11 @@ INT_RANGES = {"uint8_t": (0, 2**8 - 1), "int8_t": (-2**7, 2**7 - 1), "uint16_t":
 ACTING_COMMANDS = {
     mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_MISSION_START,
     mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_DO_REPOSITION,
+    mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_DO_PAUSE_CONTINUE, mavlink.MAV_CMD_DO_CHANGE_SPEED,
+    mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN,
 }
+# Acting commands without a refused form: sent only to other systems.
+UNREFUSABLE_COMMANDS = {mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_NAV_LAND}
 # What the autopilot reads, besides the mission protocol; everything else in the dialect is ignored.
 HANDLED = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
@@ -164,6 +170,12 @@ class HostileTraffic:
             p[0] = self.rng.choice((math.nan, -2.0, 0.5, 1e6))
         elif command == mavlink.MAV_CMD_DO_REPOSITION:
             p[4] = self.rng.choice((math.nan, math.inf, -math.inf))  # not a finite position
+        elif command == mavlink.MAV_CMD_DO_PAUSE_CONTINUE:
+            p[0] = self.rng.choice((math.nan, math.inf, 2.0, -1.0, 0.5))  # neither 0 (pause) nor 1
+        elif command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+            p[0] = self.rng.choice((2.0, 3.0, 7.0))  # climb/descent or unknown speed types
+        elif command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            p[0] = self.rng.choice((math.nan, 3.0, 5.0, -1.0, 0.5))  # no reboot or shutdown (armed: refused anyway)
         else:
             p[0] = bad
         return p
@@ -173,7 +185,7 @@ class HostileTraffic:
         known = sorted(ACTING_COMMANDS | {mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                                           mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
         command = self.rng.choice(known) if self.rng.random() < 0.6 else self._int("uint16_t")
-        if us and command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        if us and command in UNREFUSABLE_COMMANDS:
             ts = self.rng.randint(2, 255)  # no refused form: only to another system
         p = self._refused_params(command) if us and command in ACTING_COMMANDS else [self._float() for _ in range(7)]
         if self.rng.random() < 0.5:

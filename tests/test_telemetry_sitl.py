@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from telemetry.schemas import (
+    FenceV1,
     HealthV1,
     MissionStateV1,
     NavEstimateV1,
@@ -144,7 +145,8 @@ def test_telemetry_of_a_sitl_flight(tmp_path):
     assert v["alive"] == ["autopilot", "sim"] and v["decode_errors"] == 0
     keys = v["keys"]
     expected = {"nav": NavEstimateV1, "route": RouteV1, "setpoint": SetpointV1, "mission": MissionStateV1,
-                "health": HealthV1, "sonar": SonarV1, "sim/truth": TruthV1}
+                "health": HealthV1, "sonar": SonarV1, "sim/truth": TruthV1,
+                "fence": FenceV1}  # published (empty) with no fence too, so a monitor can clear its drawing
     assert set(keys) == set(expected) | {"particles"}, sorted(keys)
     for suffix, cls in expected.items():
         assert keys[suffix]["encoding"] == f"application/json;{cls.SCHEMA}"
