@@ -2,7 +2,8 @@
 
     .venv/bin/pip install -e ".[bench]"          # numba + the peers (see benchmarks/README.md)
     .venv/bin/python benchmarks/run_all.py        # about 5 minutes; writes benchmarks/results.json
-    .venv/bin/python benchmarks/run_all.py --quick --skip-sitl
+    .venv/bin/python benchmarks/run_all.py --quick --skip-sitl --skip-campaign
+    LAUV_HARBOUR_MAP=../shared/maps/apdl-large.npz .venv/bin/python benchmarks/run_all.py --only campaign
 
 Peers run in the same process as ours, interleaved repetition by repetition, so that ratios
 mean something on a noisy machine. Each figure is the median of the repetitions with its
@@ -412,6 +413,25 @@ def bench_sitl(args) -> None:
         record("sitl", "500-item mission upload", "benchmarks/mission_upload.py", None, note="timed out")
 
 
+def bench_campaign(args) -> None:
+    """Harbour missions per hour through lauv-campaign (benchmarks/campaign_throughput.py); the
+    map from $LAUV_HARBOUR_MAP, else lauv-reproduce's default; skipped without it."""
+    script = ROOT / "benchmarks" / "campaign_throughput.py"
+    case = "harbour missions per hour (lauv-campaign, in-process, all CPUs)"
+    cmd = [sys.executable, str(script), "--runs", "4" if args.quick else "8"]
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=7200, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        record("campaign", case, "benchmarks/campaign_throughput.py", None, note="timed out")
+        return
+    text = (out.stdout + out.stderr).strip()
+    rate = re.findall(r": (\d+) missions/hour", out.stdout)
+    note = next((line for line in out.stdout.splitlines() if "skipped" in line), None)
+    record("campaign", case, "benchmarks/campaign_throughput.py", None,
+           **({"note": note} if note else {"per_hour": float(rate[-1]) if rate else None,
+                                           "output": out.stdout.strip()[-600:] or text[-600:]}))
+
+
 # --- report ------------------------------------------------------------------------------------
 def print_table(meta: dict) -> None:
     print()
@@ -429,6 +449,8 @@ def print_table(meta: dict) -> None:
         extra = ""
         if "state_mb" in row:
             extra = f"particle state {row['state_mb']:.1f} MB, peak traced {row['peak_mb']:.1f} MB"
+        elif row.get("per_hour") is not None:
+            extra = f"{row['per_hour']:.0f} missions/hour"
         elif "factor" in row or "output" in row or "note" in row:
             extra = (f"{row['factor']:.1f}x real time" if row.get("factor") else
                      row.get("note") or row.get("output", "").replace("\n", " | ")[-300:])
@@ -447,7 +469,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer sizes and repetitions (a smoke run)")
     ap.add_argument("--skip-sitl", action="store_true", help="skip the SITL and mission-upload benchmarks")
-    ap.add_argument("--only", choices=["pf", "planner", "startup", "memory", "sitl"], action="append")
+    ap.add_argument("--skip-campaign", action="store_true", help="skip the campaign throughput benchmark (minutes)")
+    ap.add_argument("--only", choices=["pf", "planner", "startup", "memory", "sitl", "campaign"], action="append")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results.json")
     args = ap.parse_args()
     meta = {
@@ -461,7 +484,7 @@ def main() -> int:
         meta["cpu"] = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    wanted = args.only or ["startup", "pf", "planner", "memory", "sitl"]
+    wanted = args.only or ["startup", "pf", "planner", "memory", "sitl", "campaign"]
     t0 = time.perf_counter()
     if "startup" in wanted:
         print("numba start-up cost ...", flush=True)
@@ -478,6 +501,9 @@ def main() -> int:
     if "sitl" in wanted and not args.skip_sitl:
         print("SITL ...", flush=True)
         bench_sitl(args)
+    if "campaign" in wanted and not args.skip_campaign:
+        print("campaign throughput ...", flush=True)
+        bench_campaign(args)
     meta["wall_s"] = time.perf_counter() - t0
     print_table(meta)
     args.out.write_text(json.dumps({"meta": meta, "results": rows_out}, indent=1))

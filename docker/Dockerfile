@@ -1,5 +1,6 @@
 # syntax=docker/dockerfile:1
-# The LAUV terrain-navigation processes (lauv-sim, lauv-autopilot, lauv-monitor, lauv-sitl) in one
+# The LAUV terrain-navigation processes (lauv-sim, lauv-autopilot, lauv-monitor, lauv-sitl) and the
+# evaluation campaigns (lauv-campaign, lauv-reproduce; `dask scheduler` / `dask worker`) in one
 # image. Build from the repository root (docker/compose.yaml does this):
 #
 #   docker build -f docker/Dockerfile -t lauv-terrain-nav .
@@ -29,8 +30,12 @@ COPY sim_vehicle/ sim_vehicle/
 COPY mission/ mission/
 COPY sitl/ sitl/
 COPY telemetry/ telemetry/
+COPY experiments/ experiments/
+COPY campaign/ campaign/
 RUN pip install . \
  && lauv-sim --help >/dev/null \
+ && lauv-campaign --help >/dev/null \
+ && dask scheduler --help >/dev/null \
  && lauv-autopilot --help >/dev/null \
  && lauv-monitor --help >/dev/null \
  && python -m telemetry.healthcheck --help >/dev/null
@@ -39,8 +44,8 @@ USER lauv:lauv
 WORKDIR /var/lib/lauv
 VOLUME ["/var/lib/lauv"]
 
-# Ground station (the autopilot's udpin link), the simulator's HIL port, Zenoh.
-EXPOSE 14551/udp 14560/udp 7447/tcp
+# Ground station (the autopilot's udpin link), the simulator's HIL port, Zenoh, the Dask scheduler.
+EXPOSE 14551/udp 14560/udp 7447/tcp 8786/tcp
 
 # Healthy = the process's liveliness token is up and its status queryable answers, through the
 # process's own loopback Zenoh listener (so it does not depend on the router). compose.yaml sets

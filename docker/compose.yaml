@@ -146,6 +146,53 @@ services:
       lauv:
         ipv4_address: 172.30.57.20
 
+  # Evaluation campaigns (profile "campaign", docker/README.md): a Dask scheduler and a worker
+  # container with one worker process per CPU, one thread each, that lauv-campaign --scheduler
+  # sends its runs to. A Dask scheduler runs whatever its clients send: it is published on the
+  # host's loopback only.
+  scheduler:
+    <<: *lauv
+    profiles: ["campaign"]
+    command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    environment:
+      # A run may see this many workers die under it before it counts as failed (campaign/runner.py).
+      DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES: "3"
+    ports:
+      - "127.0.0.1:8786:8786/tcp"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 8786), 5).close()"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+      start_period: 20s
+      start_interval: 1s
+    networks:
+      lauv:
+        ipv4_address: 172.30.57.30
+
+  workers:
+    <<: *lauv
+    profiles: ["campaign"]
+    # --nworkers -1: as many worker processes as the container has CPUs; --nthreads 1: the
+    # particle filter's numba kernels and numpy are single-threaded, processes use the cores.
+    command: ["dask", "worker", "tcp://172.30.57.30:8786", "--nworkers", "-1", "--nthreads", "1", "--no-dashboard"]
+    environment:
+      OMP_NUM_THREADS: "1"
+      NUMBA_NUM_THREADS: "1"
+      LAUV_PF_THREADS: "1"  # the fast particle filter's own threads (autopilot/pf_kernels.py)
+    volumes:
+      # Map files a spec names, at the same path on the client (docker compose run ... workers
+      # lauv-campaign) and on every worker: LAUV_MAPS_DIR on the host, /maps in the containers.
+      - ${LAUV_MAPS_DIR:-./maps}:/maps:ro
+      - lauv-state:/var/lib/lauv  # the campaign's store and tables, when the client runs here
+    healthcheck:
+      disable: true
+    depends_on:
+      scheduler:
+        condition: service_healthy
+    networks:
+      lauv: {}  # any address: `--scale workers=N` adds containers
+
 networks:
   lauv:
     driver: bridge

@@ -14,8 +14,13 @@ simulated seafloor is the map plus the profile's survey error (``sim_vehicle.wor
 the harbour, none on the toy), seeded like ``lauv-sim``'s, and never shown to the autopilot.
 Each row carries ``consistency`` (the fraction of estimates whose true error lies inside the
 reported 95 % ellipse) and ``crlb_rmse_m`` (the posterior Cramer-Rao bound along the flown
-track: the physical limit next to ``rmse_m``). Seeds run in parallel worker processes; each run
-is a pure function of (scenario, seed).
+track: the physical limit next to ``rmse_m``). Each run is a pure function of (scenario, seed).
+
+The runs go through the campaign machinery (:mod:`campaign`): the scenarios are the built-in
+spec ``campaign/specs/paper.toml`` (``lauv-campaign paper`` runs the same runs), this program's
+options become its ``[fixed]`` settings, the runs execute on an embedded Dask cluster of
+``--workers`` processes (1: in this process) and land in ``OUT/runs.jsonl``, so an interrupted
+reproduction resumes, and the table is made from the stored runs.
 """
 
 from __future__ import annotations
@@ -26,8 +31,6 @@ import logging
 import math
 import os
 import sys
-import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -60,6 +63,10 @@ HARBOUR_GOAL_EN_M = (-46.0, 231.0)
 # the route where a planner that knows hazards only by depth skims the shore (5 m from it).
 CHANNEL_START_EN_M = (-1000.0, 1100.0)
 CHANNEL_GOAL_EN_M = (-600.0, 2400.0)
+# A run's flight-time limit is at least this (short routes still get time to turn and settle).
+MIN_TIME_BUDGET_S = 60.0
+# Particle snapshots kept for the run figures, as fractions of the planned route's flight time.
+SNAPSHOT_FRACTIONS = (0.02, 0.33, 0.66, 0.97)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,18 +107,26 @@ def _paper_pair(base: Scenario) -> list[Scenario]:
     return [replace(base, name=f"{base.name}-{p}", planner=p) for p in PLANNERS[:2]]
 
 
-def harbour_scenarios(map_path: Path) -> list[Scenario]:
-    """The paper's real-map experiment on the harbour survey, from its flight profile."""
-    bathy = load_map(map_path)
+def profile_scenario(map_spec: str, *, name: str, planner: str, start_en_m: tuple[float, float],
+                     goal_en_m: tuple[float, float], start_theta_rad: float | None = None,
+                     vehicle_depth_m: float = Scenario.__dataclass_fields__["vehicle_depth_m"].default,
+                     description: str = "") -> Scenario:
+    """A run on any map from its flight profile (:mod:`mission.flight_profile`), as ``lauv-sitl``
+    flies it: sample time, speed, guidance, calibration, the world's error, Table 1's IMU at that
+    sample time, the profile's filter and planner. ``start_theta_rad`` None: towards the goal."""
+    bathy = load_map(map_spec)
     profile = profile_for(bathy)
-    base = Scenario(
-        name="harbour",
-        map_name=str(map_path),
-        planner="shortest",
-        start_en_m=HARBOUR_START_EN_M,
-        goal_en_m=HARBOUR_GOAL_EN_M,
-        start_theta_rad=math.atan2(HARBOUR_GOAL_EN_M[1] - HARBOUR_START_EN_M[1], HARBOUR_GOAL_EN_M[0] - HARBOUR_START_EN_M[0]),
-        vehicle_depth_m=2.0,
+    filt = filter_params_for(profile, bathy)
+    if start_theta_rad is None:
+        start_theta_rad = math.atan2(goal_en_m[1] - start_en_m[1], goal_en_m[0] - start_en_m[0])
+    return Scenario(
+        name=name,
+        map_name=str(map_spec),
+        planner=planner,
+        start_en_m=(float(start_en_m[0]), float(start_en_m[1])),
+        goal_en_m=(float(goal_en_m[0]), float(goal_en_m[1])),
+        start_theta_rad=start_theta_rad,
+        vehicle_depth_m=vehicle_depth_m,
         dt_s=profile.dt_s,
         cruise_speed_m_s=profile.cruise_speed_m_s,
         lookahead_m=profile.lookahead_m,
@@ -125,8 +140,18 @@ def harbour_scenarios(map_path: Path) -> list[Scenario]:
         compass=profile.compass_sigma_deg > 0,
         compass_bias_sigma_deg=profile.world_compass_bias_deg,
         imu=table1_imu(profile.dt_s),
-        filter=filter_params_for(profile, bathy),
-        planner_params=planner_params_for(profile, filter_params_for(profile, bathy)),
+        filter=filt,
+        planner_params=planner_params_for(profile, filt),
+        description=description,
+    )
+
+
+def harbour_scenarios(map_path: Path) -> list[Scenario]:
+    """The paper's real-map experiment on the harbour survey, from its flight profile."""
+    profile = profile_for(load_map(map_path))
+    base = profile_scenario(
+        str(map_path), name="harbour", planner="shortest", start_en_m=HARBOUR_START_EN_M, goal_en_m=HARBOUR_GOAL_EN_M,
+        vehicle_depth_m=2.0,
         description=f"paper Figs. 6-7 on the Leixoes harbour survey {map_path.name}: depth 2 m, world error {profile.world_error_m} m",
     )
     scenarios = [replace(base, name=f"harbour-{p}", planner=p) for p in PLANNERS]
@@ -227,8 +252,8 @@ def _run_seed(args: tuple[Scenario, np.ndarray, float, int]) -> tuple[str, int, 
                         dropout_probability=1.0 if scenario.planner == "dead-reckoning" else 0.0)
     settings = LoopSettings(
         dt_s=scenario.dt_s,
-        max_time_s=max(60.0, scenario.time_budget_factor * expected_s),
-        snapshot_times_s=tuple(expected_s * f for f in (0.02, 0.33, 0.66, 0.97)),
+        max_time_s=max(MIN_TIME_BUDGET_S, scenario.time_budget_factor * expected_s),
+        snapshot_times_s=tuple(expected_s * f for f in SNAPSHOT_FRACTIONS),
         record_every=1,  # every sample for the bound; decimated below
         sonar=sonar,
         imu=scenario.imu,
@@ -307,32 +332,57 @@ def crlb_params(scenario: Scenario) -> CrlbParams:
     )
 
 
-def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult]) -> dict:
+def run_metrics(scenario: Scenario, result: LoopResult) -> dict:
+    """One run's figures of merit (what a campaign stores per run and :func:`summarise` pools)."""
     # Reached: the true vehicle came within goal_radius_m of the goal (the autopilot stops on
     # its *estimate*, so the true final position also carries the estimate's error).
-    reached = [(not r.grounded) and r.closest_to_goal_m <= scenario.goal_radius_m for r in results]
-    rmse = np.array([r.rmse_m for r in results])
+    reached = (not result.grounded) and result.closest_to_goal_m <= scenario.goal_radius_m
+    return {
+        "rmse_m": float(result.rmse_m),
+        "final_error_m": float(result.final_error_m),
+        "max_error_m": float(result.max_error_m),
+        "path_length_m": float(result.path_length_m),
+        "reached_goal": bool(reached),
+        "grounded": bool(result.grounded),
+        "duration_s": float(result.duration_s),
+        "closest_to_goal_m": float(result.closest_to_goal_m),
+        "localised_fraction": float(np.mean(result.localised)),
+        "consistency": float(result.consistency),
+        "crlb_rmse_m": float(result.crlb_rmse_m),
+        "go_arounds": int(result.go_arounds),
+        "arrival_missed": bool(result.arrival_missed),
+    }
+
+
+def summarise(scenario: Scenario, route: dict, runs: list[dict]) -> dict:
+    """One results.json row from the runs' :func:`run_metrics` and the planned route's
+    ``planned_length_m`` and ``min_hazard_distance_m``."""
+    rmse = np.array([r["rmse_m"] for r in runs])
+
+    def mean(key: str) -> float:
+        return float(np.mean([r[key] for r in runs]))
+
     return {
         "scenario": scenario.name,
         "map": scenario.map_name,
         "planner": scenario.planner,
-        "seeds": len(results),
+        "seeds": len(runs),
         "rmse_m": float(rmse.mean()),
         "rmse_std_m": float(rmse.std(ddof=1)) if len(rmse) > 1 else 0.0,
         "rmse_median_m": float(np.median(rmse)),
-        "final_error_m": float(np.mean([r.final_error_m for r in results])),
-        "max_error_m": float(np.mean([r.max_error_m for r in results])),
-        "path_length_m": float(np.mean([r.path_length_m for r in results])),
-        "planned_length_m": float(route.length_m),
-        "reached_goal": float(np.mean(reached)),
-        "grounded": float(np.mean([r.grounded for r in results])),
-        "duration_s": float(np.mean([r.duration_s for r in results])),
-        "localised_fraction": float(np.mean([r.localised.mean() for r in results])),
-        "consistency": float(np.mean([r.consistency for r in results])),
-        "consistency_min": float(np.min([r.consistency for r in results])),
-        "crlb_rmse_m": float(np.mean([r.crlb_rmse_m for r in results])),
-        "crlb_rmse_median_m": float(np.median([r.crlb_rmse_m for r in results])),
-        "final_error_median_m": float(np.median([r.final_error_m for r in results])),
+        "final_error_m": mean("final_error_m"),
+        "max_error_m": mean("max_error_m"),
+        "path_length_m": mean("path_length_m"),
+        "planned_length_m": float(route["planned_length_m"]),
+        "reached_goal": mean("reached_goal"),
+        "grounded": mean("grounded"),
+        "duration_s": mean("duration_s"),
+        "localised_fraction": mean("localised_fraction"),
+        "consistency": mean("consistency"),
+        "consistency_min": float(np.min([r["consistency"] for r in runs])),
+        "crlb_rmse_m": mean("crlb_rmse_m"),
+        "crlb_rmse_median_m": float(np.median([r["crlb_rmse_m"] for r in runs])),
+        "final_error_median_m": float(np.median([r["final_error_m"] for r in runs])),
         "world_error_m": scenario.world_error_m,
         "settings": {
             "n_particles": scenario.filter.n_particles,
@@ -348,7 +398,7 @@ def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult]
             "terrain_quantile": scenario.planner_params.terrain_quantile,
             "information_sigma_m": scenario.planner_params.information_sigma_m,
             "hazard_margin_m": scenario.planner_params.hazard_margin_m,
-            "min_hazard_distance_m": route.min_hazard_distance_m,
+            "min_hazard_distance_m": route["min_hazard_distance_m"],
             "goal_radius_m": scenario.goal_radius_m,
             "sonar_max_range_m": scenario.sonar_max_range_m,
             "start_en_m": list(scenario.start_en_m),
@@ -357,44 +407,94 @@ def summarise(scenario: Scenario, route: PlannedRoute, results: list[LoopResult]
     }
 
 
+@dataclass(frozen=True)
+class _StoredRoute:
+    """What experiments.report draws of a planned route, from a stored run."""
+
+    waypoints_en_m: np.ndarray
+    planner: str
+
+
+@dataclass(frozen=True)
+class _StoredRun:
+    """What experiments.report draws of a run, rebuilt from its store record (its ``track``)."""
+
+    time_s: np.ndarray
+    truth_en_m: np.ndarray
+    estimate_en_m: np.ndarray
+    crlb_sigma_m: np.ndarray | None
+    snapshots: list
+    rmse_m: float
+    final_error_m: float
+
+
+def _stored_run(record: dict) -> _StoredRun:
+    series, track = record["series"], record["track"]
+
+    def arr(values, cols=None):
+        a = np.array([np.nan if v is None else v for v in values], float)
+        return a.reshape(-1, cols) if cols else a
+
+    return _StoredRun(
+        time_s=arr(series["time_s"]), truth_en_m=arr(track["truth_en_m"], 2), estimate_en_m=arr(track["estimate_en_m"], 2),
+        crlb_sigma_m=arr(series["crlb_sigma_m"]) if series.get("crlb_sigma_m") is not None else None,
+        snapshots=[(t, arr(p, 2)) for t, p in track["snapshots"]],
+        rmse_m=record["metrics"]["rmse_m"], final_error_m=record["metrics"]["final_error_m"],
+    )
+
+
+STORE_NAME = "runs.jsonl"  # in the output directory: a re-run resumes from it (campaign.store)
+
+
 def run(
     scenarios: list[Scenario], seeds: int, out_dir: Path, *, workers: int, figures: bool, progress: bool
 ) -> list[dict]:
-    from tqdm import tqdm
+    """``seeds`` seeds of each scenario through the campaign machinery (campaign.runner: an
+    embedded Dask cluster of ``workers`` processes, 1 = this process); the results rows."""
+    from campaign.spec import scenario_runs
+
+    runs = [r for sc in scenarios for r in scenario_runs(sc, range(seeds), keep_track=True)]
+    return run_campaign_report(scenarios, runs, out_dir, workers=workers, figures=figures, progress=progress)
+
+
+def run_campaign_report(scenarios: list[Scenario], runs: list, out_dir: Path, *, workers: int, figures: bool,
+                        progress: bool) -> list[dict]:
+    """The campaign runs (campaign.spec.CampaignRun, labelled by scenario name), the ones not in
+    OUT/runs.jsonl computed; then results.json, results.md and the figures, a row per scenario."""
+    from campaign.runner import run_campaign
+    from campaign.store import RunStore
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    routes = {s.name: plan_for(s) for s in scenarios}
-    jobs = [(s, routes[s.name].waypoints_en_m, routes[s.name].length_m, seed) for s in scenarios for seed in range(seeds)]
-    by_scenario: dict[str, dict[int, LoopResult]] = {s.name: {} for s in scenarios}
-    t0 = time.perf_counter()
-    bar = tqdm(total=len(jobs), desc="runs", unit="run", disable=not progress, file=sys.stderr)
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for name, seed, res in pool.map(_run_seed, jobs, chunksize=1):
-                by_scenario[name][seed] = res
-                bar.update()
-    else:
-        for job in jobs:
-            name, seed, res = _run_seed(job)
-            by_scenario[name][seed] = res
-            bar.update()
-    bar.close()
-    wall_s = time.perf_counter() - t0
-    rows = []
-    for s in scenarios:
-        results = [by_scenario[s.name][k] for k in sorted(by_scenario[s.name])]
-        rows.append(summarise(s, routes[s.name], results))
+    with RunStore(out_dir / STORE_NAME) as store:
+        outcome = run_campaign(runs, store, workers=workers, progress=progress)
+        records = dict(store.records)
+    if outcome.failed:
+        raise RuntimeError(f"{len(outcome.failed)} run(s) failed, the first: {outcome.failed[0][1]}")
+    rows, by_scenario, routes = [], {}, {}
+    for sc in scenarios:
+        mine = sorted((r for r in runs if r.label_dict["route"] == sc.name), key=lambda r: r.seed)
+        stored = [records[r.run_id] for r in mine]
+        # The run's own scenario (with the campaign's settings), under the map name it was given.
+        flown = replace(mine[0].scenario, map_name=sc.map_name)
+        rows.append(summarise(flown, stored[0]["route"], [rec["metrics"] for rec in stored]))
+        if all("track" in rec for rec in stored):
+            by_scenario[sc.name] = {r.seed: _stored_run(rec) for r, rec in zip(mine, stored)}
+            routes[sc.name] = _StoredRoute(np.array(stored[0]["track"]["waypoints_en_m"], float).reshape(-1, 2),
+                                           stored[0]["route"]["planner"])
     (out_dir / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     table = markdown_table(rows)
-    (out_dir / "results.md").write_text(
-        "# Paper reproduction\n\n" + table + f"\n\n{len(jobs)} runs in {wall_s:.1f} s wall time with {workers} worker(s).\n"
-    )
+    how = (f"{outcome.computed} runs in {outcome.wall_s:.1f} s wall time with {outcome.workers} worker(s)"
+           + (f"; {outcome.already} more were in {STORE_NAME}" if outcome.already else ""))
+    (out_dir / "results.md").write_text("# Paper reproduction\n\n" + table + f"\n\n{how}.\n")
     if figures:
         from experiments import report
 
-        report.write_figures(out_dir, scenarios, routes, by_scenario)
+        drawn = [sc for sc in scenarios if sc.name in by_scenario]
+        if len(drawn) < len(scenarios):
+            log.info("no figures for %s: stored without tracks", ", ".join(s.name for s in scenarios if s not in drawn))
+        report.write_figures(out_dir, drawn, routes, by_scenario)
     print(table)
-    print(f"\n{len(jobs)} runs in {wall_s:.1f} s wall time; results in {out_dir}")
+    print(f"\n{how}; results in {out_dir}")
     return rows
 
 
@@ -451,7 +551,8 @@ def cli(argv: list[str] | None = None) -> int:
                     help="the threshold payoff's slope normalisation quantile, 0 < Q <= 1 (default: the profile's)")
     ap.add_argument("--hazard-margin-m", type=non_negative, metavar="M",
                     help="the planners' hard distance to hazards (default: the profile's, 10 m on the harbour)")
-    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                    help="worker processes of the embedded Dask cluster (1: in this process)")
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -460,6 +561,9 @@ def cli(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         ap.error("--workers must be >= 1")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from campaign.runner import quiet_dask_logs
+
+    quiet_dask_logs()
     try:
         table = scenario_by_name(args.harbour_map)
     except (MapError, OSError) as exc:
@@ -471,31 +575,48 @@ def cli(argv: list[str] | None = None) -> int:
     missing = [n for n in wanted if n not in table]
     if missing:
         print(f"lauv-reproduce: {', '.join(missing)} skipped: no harbour map at {args.harbour_map}", file=sys.stderr)
-    scenarios = [table[n] for n in wanted if n in table]
+    wanted = [n for n in wanted if n in table]
+    fixed: dict[str, object] = {}
     if args.world is not None:
         if args.world_error_length_m is not None:
             ap.error("--world-error-length-m applies to --world-error-m, not to --world")
         try:
-            for sc in scenarios:
-                load_world(args.world, load_map(sc.map_name))  # refuse a non-overlapping world now
+            for n in wanted:
+                load_world(args.world, load_map(table[n].map_name))  # refuse a non-overlapping world now
         except (MapError, OSError) as exc:
             ap.error(f"--world: {exc}")
-        scenarios = [replace(sc, world_file=args.world, world_error_m=0.0) for sc in scenarios]
+        fixed.update(world_file=args.world, world_error_m=0.0)
     if args.world_error_m is not None:
-        scenarios = [replace(sc, world_error_m=args.world_error_m) for sc in scenarios]
+        fixed["world_error_m"] = args.world_error_m
     if args.world_error_length_m is not None:
-        scenarios = [replace(sc, world_error_length_m=args.world_error_length_m) for sc in scenarios]
-    planner = {k: v for k, v in (("payoff", args.payoff), ("terrain_quantile", args.terrain_quantile),
-                                 ("hazard_margin_m", args.hazard_margin_m)) if v is not None}
-    if planner:
-        try:
-            scenarios = [replace(sc, planner_params=replace(sc.planner_params, **planner)) for sc in scenarios]
-        except ValueError as exc:
-            ap.error(str(exc))
-    if not scenarios:
+        fixed["world_error_length_m"] = args.world_error_length_m
+    for key in ("payoff", "terrain_quantile", "hazard_margin_m"):
+        if getattr(args, key) is not None:
+            fixed[f"planner_params.{key}"] = getattr(args, key)
+    if not wanted:
         return 0
-    run(scenarios, args.seeds, args.out, workers=args.workers, figures=not args.no_figures, progress=not args.no_progress)
+    spec = paper_spec(wanted, args.seeds, fixed, harbour_map=args.harbour_map)
+    if isinstance(spec, str):
+        ap.error(spec)
+    run_campaign_report([table[n] for n in wanted], list(spec.runs), args.out, workers=args.workers, figures=not args.no_figures,
+                        progress=not args.no_progress)
     return 0
+
+
+def paper_spec(routes: list[str], seeds: int, fixed: dict, *, harbour_map: Path):
+    """The built-in campaign spec campaign/specs/paper.toml for these scenarios, seeds and
+    settings (campaign.spec.CampaignSpec), or the reason it cannot be expanded (a str)."""
+    import tomllib
+
+    from campaign.spec import SpecError, builtin_spec, expand
+
+    data = tomllib.loads(builtin_spec("paper").read_text())
+    data["axes"].update(routes=routes, seeds={"start": 0, "count": seeds})
+    data["fixed"] = dict(fixed)
+    try:
+        return expand(data, base_dir=Path.cwd(), harbour_map=harbour_map, source=builtin_spec("paper"))
+    except SpecError as exc:
+        return str(exc)
 
 
 if __name__ == "__main__":

@@ -216,6 +216,29 @@ def test_healthchecks_run_the_real_module():
         build_config(options_from_args(args))
 
 
+def test_campaign_scheduler_and_workers():
+    """docker/README.md, "Evaluation campaigns": dask scheduler + workers (one thread per process)
+    from the project's image, the scheduler on the host's loopback, the workers pointed at it."""
+    services = compose_model()["services"]
+    for name in ("scheduler", "workers"):
+        assert services[name]["profiles"] == ["campaign"]
+        assert services[name]["image"] == services["sim"]["image"]
+    scheduler, workers = command("scheduler"), command("workers")
+    assert scheduler[:2] == ["dask", "scheduler"] and workers[:2] == ["dask", "worker"]
+    for argv in (scheduler, workers):
+        proc = subprocess.run([str(Path(sys.executable).with_name("dask")), *argv[1:2], "--help"], capture_output=True,
+                              text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        for option in options_in(argv):
+            assert re.search(rf"(?<![\w-]){re.escape(option)}(?![\w-])", proc.stdout), f"{argv[:2]} has no {option}"
+    port = scheduler[scheduler.index("--port") + 1]
+    address = services["scheduler"]["networks"]["lauv"]["ipv4_address"]
+    assert f"tcp://{address}:{port}" in workers and workers[workers.index("--nthreads") + 1] == "1"
+    published = services["scheduler"]["ports"][0]
+    host_ip = published["host_ip"] if isinstance(published, dict) else str(published).split(":")[0]
+    assert host_ip == "127.0.0.1"
+
+
 # --- the Dockerfile -----------------------------------------------------------------------------
 def test_dockerfile():
     text = DOCKERFILE.read_text()
