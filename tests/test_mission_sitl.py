@@ -337,7 +337,7 @@ def test_mavproxy_scripted_mode_arm_and_wp_load(vehicles, tmp_path):
     cmd = [sys.executable, str(mavproxy), f"--master=udpout:127.0.0.1:{v.port}", "--target-system=1",
            "--target-component=1", "--non-interactive", "--no-state",
            f"--cmd=wp load {wpl};repeat add 2 mode GUIDED;repeat add 3 arm throttle;set requireexit True;"
-           "repeat add 28 exit"]
+           "repeat add 18 exit"]
     r = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=90, cwd=str(tmp_path),
                        start_new_session=True)
     out = r.stdout

@@ -284,7 +284,7 @@ def test_mavproxy_with_its_signing_module_uploads_and_flies_a_mission(vehicles, 
     cmd = [sys.executable, str(mavproxy), f"--master=udpout:127.0.0.1:{v.port}", "--target-system=1",
            "--target-component=1", "--non-interactive", "--no-state",
            f"--cmd=signing key {PASSPHRASE};wp load {wpl};repeat add 2 arm throttle;repeat add 3 mode AUTO;"
-           "set requireexit True;repeat add 20 exit"]
+           "set requireexit True;repeat add 18 exit"]
     r = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60, cwd=str(tmp_path),
                        start_new_session=True)  # MAVProxy always exits with status 1
     out = r.stdout
