@@ -100,10 +100,7 @@ class MavlinkUdpLink:
             return False
         data = msg.pack(self._packer)
         self._packer.seq = (self._packer.seq + 1) % 256
-        try:
-            self._sock.sendto(data, self.peer)
-        except OSError as exc:  # e.g. ICMP unreachable reported on a later call; UDP is lossy anyway
-            log.debug("send to %s failed: %s", self.peer, exc)
+        if not self.send_raw(data):
             return False
         self.tx_packets += 1
         return True

@@ -52,7 +52,8 @@ VEHICLE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
 NO_INDEX = (-1, 65535)  # PARAM_VALUE.param_index when the vehicle gives none (uint16 on the wire)
 FLOAT24_EXACT = 2**24  # integers above this are not all representable in the float32 that carries them
 
-_INTEGER_RANGES = {
+# The integer MAV_PARAM_TYPEs and the values each can hold (the autopilot's PARAM_SET check uses it too).
+INTEGER_PARAM_RANGES = {
     mavlink.MAV_PARAM_TYPE_UINT8: (0, 2**8 - 1),
     mavlink.MAV_PARAM_TYPE_INT8: (-(2**7), 2**7 - 1),
     mavlink.MAV_PARAM_TYPE_UINT16: (0, 2**16 - 1),
@@ -83,7 +84,7 @@ def wire_value(value: float, param_type: int) -> tuple[float | None, str | None]
     if param_type in INTEGER_PARAM_TYPES:
         if value != int(value):
             return None, f"{value:g} is not an integer ({param_type_name(param_type)} parameter)"
-        lo, hi = _INTEGER_RANGES[param_type]
+        lo, hi = INTEGER_PARAM_RANGES[param_type]
         if not lo <= value <= hi:
             return None, f"{value:g} is outside {lo}..{hi} ({param_type_name(param_type)} parameter)"
         if abs(value) > FLOAT24_EXACT and to_float32(value) != value:

@@ -59,6 +59,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.service.state_files import move_aside, remove_stale_temporaries
 from mission.bounded_json import InputLimitError, loads_bounded, read_file_bounded
 from mission.mission_files import write_text_atomically
+from mission.param_protocol import INTEGER_PARAM_RANGES
 
 log = logging.getLogger(__name__)
 
@@ -515,17 +516,8 @@ class ParamProtocol:
         out.broadcast.append(self.param_value(index))
 
 
-# The integer MAV_PARAM_TYPEs and the values each can hold; REAL32/REAL64 carry any number.
-_INTEGER_TYPES = {
-    mavlink.MAV_PARAM_TYPE_UINT8: (0, 2**8 - 1),
-    mavlink.MAV_PARAM_TYPE_INT8: (-(2**7), 2**7 - 1),
-    mavlink.MAV_PARAM_TYPE_UINT16: (0, 2**16 - 1),
-    mavlink.MAV_PARAM_TYPE_INT16: (-(2**15), 2**15 - 1),
-    mavlink.MAV_PARAM_TYPE_UINT32: (0, 2**32 - 1),
-    mavlink.MAV_PARAM_TYPE_INT32: (-(2**31), 2**31 - 1),
-    mavlink.MAV_PARAM_TYPE_UINT64: (0, 2**64 - 1),
-    mavlink.MAV_PARAM_TYPE_INT64: (-(2**63), 2**63 - 1),
-}
+# The integer MAV_PARAM_TYPEs and the values each can hold (the ground-station client's table);
+# REAL32/REAL64 carry any number.
 _REAL_TYPES = (mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_REAL64)
 
 
@@ -536,7 +528,7 @@ def param_type_problem(param_type: int, value: float) -> str | None:
     """
     if param_type in _REAL_TYPES:
         return None
-    bounds = _INTEGER_TYPES.get(param_type)
+    bounds = INTEGER_PARAM_RANGES.get(param_type)
     if bounds is None:
         return f"refused, param_type {param_type} is not a MAV_PARAM_TYPE (1..10)"
     lo, hi = bounds
